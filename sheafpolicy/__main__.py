@@ -1,0 +1,5 @@
+import sys
+
+from sheafpolicy.cli import main
+
+sys.exit(main())

@@ -1,0 +1,188 @@
+r"""Agent graphs: which robots share a workspace, as a canonical undirected graph.
+
+An :class:`AgentGraph` stores each undirected edge once, as ``(u, v)`` with ``u < v``,
+sorted lexicographically. That order is the edge order of every sheaf built on the
+graph: edge ``e`` of :attr:`AgentGraph.edges` is edge ``e`` of the coboundary.
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Iterable, Sequence
+
+import networkx as nx
+import torch
+from torch import Tensor
+
+
+class AgentGraph:
+    r"""An undirected graph of ``N`` agents, with canonical edges.
+
+    Args:
+        edge_index (Tensor or sequence of pairs): ``[2, E]`` long tensor in PyG's
+            convention (both directions) or with each edge once; or a list of
+            ``(u, v)`` pairs. Duplicate and reversed edges are merged.
+        num_nodes (int, optional): number of agents. Defaults to ``max(edge_index) + 1``;
+            required when the graph has isolated agents beyond the largest id or no edges.
+
+    Shapes:
+        - :attr:`edges`: ``[2, E]``, ``edges[0] < edges[1]``, sorted.
+        - :attr:`edge_index`: ``[2, 2E]``, both directions (PyG's convention).
+
+    Raises:
+        ValueError: for self-loops, negative ids, ids ``>= num_nodes``, a wrong shape or
+            dtype, or an empty node set.
+    """
+
+    def __init__(self, edge_index: Tensor | Sequence[Sequence[int]], num_nodes: int | None = None):
+        index = _as_edge_tensor(edge_index)
+        if num_nodes is None:
+            if index.numel() == 0:
+                raise ValueError("AgentGraph: num_nodes is required when there are no edges")
+            num_nodes = int(index.max()) + 1
+        if isinstance(num_nodes, bool) or not isinstance(num_nodes, numbers.Integral):
+            raise ValueError(f"AgentGraph: num_nodes must be an int, got {type(num_nodes).__name__}")
+        num_nodes = int(num_nodes)
+        if num_nodes <= 0:
+            raise ValueError(f"AgentGraph: the node set is empty (num_nodes={num_nodes})")
+        if index.numel() > 0:
+            if int(index.min()) < 0:
+                raise ValueError(f"AgentGraph: negative node id {int(index.min())} in edge_index")
+            if int(index.max()) >= num_nodes:
+                raise ValueError(
+                    f"AgentGraph: node id {int(index.max())} out of range for num_nodes={num_nodes}"
+                )
+            loops = index[0] == index[1]
+            if bool(loops.any()):
+                node = int(index[0, loops][0])
+                raise ValueError(f"AgentGraph: self-loop at node {node}; an agent is not its own neighbour")
+        lo, hi = torch.minimum(index[0], index[1]), torch.maximum(index[0], index[1])
+        canonical = torch.unique(lo * num_nodes + hi)  # sorted, duplicates merged
+        self._num_nodes = num_nodes
+        self._edges = torch.stack([canonical // num_nodes, canonical % num_nodes])
+
+    # ------------------------------------------------------------------ builders
+    @classmethod
+    def from_networkx(cls, graph: nx.Graph) -> AgentGraph:
+        """From a networkx graph whose nodes are ``0..N-1`` (relabel others first)."""
+        nodes = sorted(graph.nodes)
+        if nodes != list(range(len(nodes))):
+            raise ValueError(
+                "AgentGraph.from_networkx: nodes must be the integers 0..N-1; "
+                "use networkx.convert_node_labels_to_integers first"
+            )
+        return cls(list(graph.edges), num_nodes=len(nodes))
+
+    @classmethod
+    def complete(cls, n: int) -> AgentGraph:
+        """Every pair of the ``n`` agents is joined."""
+        return cls(torch.combinations(torch.arange(_positive(n, "complete")), 2).T, num_nodes=n)
+
+    @classmethod
+    def ring(cls, n: int) -> AgentGraph:
+        """A cycle ``0-1-...-(n-1)-0`` (a single edge for ``n = 2``)."""
+        nodes = torch.arange(_positive(n, "ring"))
+        return cls(torch.stack([nodes, (nodes + 1) % n])[:, : n if n > 2 else n - 1], num_nodes=n)
+
+    @classmethod
+    def chain(cls, n: int) -> AgentGraph:
+        """A path ``0-1-...-(n-1)``."""
+        nodes = torch.arange(_positive(n, "chain"))
+        return cls(torch.stack([nodes[:-1], nodes[1:]]), num_nodes=n)
+
+    @classmethod
+    def star(cls, n: int) -> AgentGraph:
+        """Agent 0 joined to each of the other ``n - 1``."""
+        leaves = torch.arange(1, _positive(n, "star"))
+        return cls(torch.stack([torch.zeros_like(leaves), leaves]), num_nodes=n)
+
+    @classmethod
+    def grid(cls, rows: int, cols: int) -> AgentGraph:
+        """A ``rows x cols`` lattice; node ``r * cols + c`` sits at row ``r``, column ``c``."""
+        ids = torch.arange(_positive(rows, "grid") * _positive(cols, "grid")).view(rows, cols)
+        right = torch.stack([ids[:, :-1].reshape(-1), ids[:, 1:].reshape(-1)])
+        down = torch.stack([ids[:-1, :].reshape(-1), ids[1:, :].reshape(-1)])
+        return cls(torch.cat([right, down], dim=1), num_nodes=rows * cols)
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def num_nodes(self) -> int:
+        return self._num_nodes
+
+    @property
+    def num_edges(self) -> int:
+        """Number of undirected edges ``E``."""
+        return self._edges.shape[1]
+
+    @property
+    def edges(self) -> Tensor:
+        """Canonical undirected edges ``[2, E]`` with ``u < v``, sorted."""
+        return self._edges.clone()
+
+    @property
+    def edge_index(self) -> Tensor:
+        """PyG ``edge_index`` ``[2, 2E]``: each edge in both directions."""
+        return torch.cat([self._edges, self._edges.flip(0)], dim=1)
+
+    def degrees(self) -> Tensor:
+        """Number of neighbours of each agent, ``[N]``."""
+        return torch.bincount(self._edges.reshape(-1), minlength=self._num_nodes)
+
+    def neighbors(self, u: int) -> list[int]:
+        """Sorted neighbours of agent ``u``."""
+        if not 0 <= u < self._num_nodes:
+            raise ValueError(f"AgentGraph.neighbors: node {u} out of range for num_nodes={self._num_nodes}")
+        src, dst = self._edges
+        return sorted([*dst[src == u].tolist(), *src[dst == u].tolist()])
+
+    def num_components(self) -> int:
+        """Number of connected components (isolated agents count as one each)."""
+        return nx.number_connected_components(self.to_networkx())
+
+    def to_networkx(self) -> nx.Graph:
+        graph = nx.Graph()
+        graph.add_nodes_from(range(self._num_nodes))
+        graph.add_edges_from(self._edges.T.tolist())
+        return graph
+
+    def relabel(self, perm: Tensor | Sequence[int]) -> AgentGraph:
+        """The same graph with node ``i`` renamed ``perm[i]``."""
+        perm = torch.as_tensor(perm, dtype=torch.long)
+        if sorted(perm.tolist()) != list(range(self._num_nodes)):
+            raise ValueError(f"AgentGraph.relabel: perm must be a permutation of 0..{self._num_nodes - 1}")
+        return AgentGraph(perm[self._edges], num_nodes=self._num_nodes)
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, AgentGraph)
+            and other.num_nodes == self.num_nodes
+            and torch.equal(other._edges, self._edges)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self._num_nodes, tuple(self._edges.reshape(-1).tolist())))
+
+    def __repr__(self) -> str:
+        return f"AgentGraph(num_nodes={self.num_nodes}, num_edges={self.num_edges})"
+
+
+def _positive(n: int, builder: str) -> int:
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n <= 0:
+        raise ValueError(f"AgentGraph.{builder}: the number of agents must be a positive int, got {n!r}")
+    return n
+
+
+def _as_edge_tensor(edge_index: Tensor | Iterable[Sequence[int]]) -> Tensor:
+    """Validate the shape and dtype of an edge list and return it as ``[2, E]`` long."""
+    if isinstance(edge_index, Tensor):
+        if edge_index.dtype.is_floating_point or edge_index.dtype in (torch.bool, torch.complex64, torch.complex128):
+            raise ValueError(f"AgentGraph: edge_index must be an integer tensor, got dtype {edge_index.dtype}")
+        if edge_index.dim() != 2 or edge_index.shape[0] != 2:
+            raise ValueError(f"AgentGraph: edge_index must have shape [2, E], got {list(edge_index.shape)}")
+        return edge_index.to(torch.long)
+    pairs = [tuple(p) for p in edge_index]
+    if any(len(p) != 2 for p in pairs):
+        raise ValueError("AgentGraph: each edge must be a pair (u, v)")
+    if any(isinstance(x, bool) or not isinstance(x, numbers.Integral) for p in pairs for x in p):
+        raise ValueError("AgentGraph: node ids must be ints")
+    return torch.tensor([[int(a), int(b)] for a, b in pairs], dtype=torch.long).reshape(-1, 2).T

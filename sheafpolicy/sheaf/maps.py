@@ -1,0 +1,195 @@
+r"""Restriction maps :math:`\mathcal{F}_{u \trianglelefteq e}: \mathcal{F}(u) \to \mathcal{F}(e)`.
+
+Every parametrisation returns the pair ``(F_u, F_v)`` of padded maps, each
+``[E, D_e, D]``, for the canonical edges ``e = (u, v)``: ``F_u[e]`` maps ``x_u`` into edge
+``e``'s stalk, ``F_v[e]`` maps ``x_v``. Entries outside ``d_e x d_u`` are zero.
+:class:`IdentityMaps` returns ``None``: the operators then skip the products.
+
+Kinds:
+    - ``"identity"``: :math:`\mathcal{F}_{u \trianglelefteq e} = I` (needs ``d_u = d_e``).
+    - ``"diagonal"``: a learnable diagonal (rectangular when ``d_e != d_u``).
+    - ``"orthogonal"``: orthonormal rows, :math:`F F^\top = I_{d_e}` (a Stiefel point), as the
+      first ``d_e`` rows of :math:`\exp(A - A^\top)`. Orthonormality holds by construction,
+      so it survives any optimiser step, and ``L_nc`` cannot shrink the maps to zero.
+    - ``"general"``: learnable dense matrices.
+    - fixed tensors: :class:`FixedMaps`, user-given (and possibly computed, differentiable) maps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from sheafpolicy.sheaf.stalks import StalkLayout
+
+MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
+
+
+def diagonal_maps(weights: Tensor, edge_dim: int, node_dim: int) -> Tensor:
+    """Rectangular diagonal matrices ``[..., edge_dim, node_dim]`` from ``weights [..., min(edge_dim, node_dim)]``."""
+    k = min(edge_dim, node_dim)
+    diag = torch.diag_embed(weights[..., :k])
+    return nn.functional.pad(diag, (0, node_dim - k, 0, edge_dim - k))
+
+
+def orthogonal_maps(generators: Tensor, edge_dim: int) -> Tensor:
+    r"""First ``edge_dim`` rows of :math:`\exp(A - A^\top)`: ``[..., D, D] -> [..., edge_dim, D]``, orthonormal rows."""
+    return torch.linalg.matrix_exp(generators - generators.transpose(-1, -2))[..., :edge_dim, :]
+
+
+def _side_masks(layout: StalkLayout, edges: Tensor) -> Tensor:
+    """``[2, E, D_e, D]`` masks of the entries each side's map may use."""
+    node = layout.node_mask[edges]  # [2, E, D]
+    return layout.edge_mask[None, :, :, None] & node[:, :, None, :]
+
+
+class RestrictionMaps(nn.Module):
+    """Base class: ``forward() -> (F_u, F_v)`` padded ``[E, D_e, D]`` each, or ``None`` for identity."""
+
+    kind: str = "fixed"
+
+    def __init__(self, layout: StalkLayout, edges: Tensor):
+        super().__init__()
+        self.register_buffer("mask", _side_masks(layout, edges), persistent=False)
+        self.edge_dim, self.node_dim = layout.max_edge_dim, layout.max_node_dim
+
+
+class IdentityMaps(RestrictionMaps):
+    kind = "identity"
+
+    def __init__(self, layout: StalkLayout, edges: Tensor):
+        dims = set(layout.node_dims) | set(layout.edge_dims)
+        if len(dims) != 1:
+            u, v = edges[:, 0].tolist() if edges.numel() else (0, 0)
+            raise ValueError(
+                "CellularSheaf: identity maps need every node and edge stalk to have the same dim; "
+                f"got node dims {sorted(set(layout.node_dims))} and edge dims {sorted(set(layout.edge_dims))} "
+                "(use maps='orthogonal', 'diagonal' or 'general' for rectangular maps)"
+            )
+        super().__init__(layout, edges)
+
+    def forward(self) -> None:
+        return None
+
+
+class DiagonalMaps(RestrictionMaps):
+    kind = "diagonal"
+
+    def __init__(self, layout: StalkLayout, edges: Tensor, init: str = "identity"):
+        super().__init__(layout, edges)
+        k = min(self.edge_dim, self.node_dim)
+        weights = torch.ones(2, edges.shape[1], k)
+        if init == "random":
+            weights = weights + 0.5 * torch.randn_like(weights)
+        self.weights = nn.Parameter(weights)
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        maps = diagonal_maps(self.weights, self.edge_dim, self.node_dim) * self.mask
+        return maps[0], maps[1]
+
+
+class OrthogonalMaps(RestrictionMaps):
+    kind = "orthogonal"
+
+    def __init__(self, layout: StalkLayout, edges: Tensor, init: str = "identity"):
+        src, dst = edges.tolist() if edges.numel() else ([], [])
+        for e, (u, v) in enumerate(zip(src, dst)):
+            d_e = layout.edge_dims[e]
+            if d_e > min(layout.node_dims[u], layout.node_dims[v]):
+                raise ValueError(
+                    f"CellularSheaf: orthogonal maps need d_e <= d_u, d_v; edge {e}=({u}, {v}) has "
+                    f"d_e={d_e}, d_u={layout.node_dims[u]}, d_v={layout.node_dims[v]}"
+                )
+        super().__init__(layout, edges)
+        generators = torch.zeros(2, edges.shape[1], self.node_dim, self.node_dim)
+        if init == "random":
+            generators = torch.randn_like(generators)
+        self.generators = nn.Parameter(generators)
+        node = layout.node_mask[edges]  # [2, E, D]: the skew generator lives in the d_u x d_u block
+        self.register_buffer("block", node[..., :, None] & node[..., None, :], persistent=False)
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        maps = orthogonal_maps(self.generators * self.block, self.edge_dim) * self.mask
+        return maps[0], maps[1]
+
+
+class GeneralMaps(RestrictionMaps):
+    kind = "general"
+
+    def __init__(self, layout: StalkLayout, edges: Tensor, init: str = "identity"):
+        super().__init__(layout, edges)
+        shape = (2, edges.shape[1], self.edge_dim, self.node_dim)
+        matrices = torch.eye(self.edge_dim, self.node_dim).expand(shape).clone()
+        if init == "random":
+            matrices = torch.randn(shape) / self.node_dim**0.5
+        self.matrices = nn.Parameter(matrices)
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        maps = self.matrices * self.mask
+        return maps[0], maps[1]
+
+
+class FixedMaps(RestrictionMaps):
+    """User-given maps: ``(F_u, F_v)`` each ``[E, d_e, d]`` (uniform) or a list of ``E`` matrices
+    ``[d_e, d_u]`` / ``[d_e, d_v]`` (heterogeneous). Tensors that require grad stay in the graph."""
+
+    def __init__(self, layout: StalkLayout, edges: Tensor, maps: Sequence):
+        super().__init__(layout, edges)
+        if len(maps) != 2:
+            raise ValueError("CellularSheaf: fixed maps must be a pair (F_u, F_v)")
+        sides = [self._padded(layout, edges, side, maps[side]) for side in (0, 1)]
+        if any(s.requires_grad for s in sides):
+            self.maps = sides  # computed maps (e.g. from a SheafLearner): keep the autograd graph
+        else:
+            self.register_buffer("maps_u", sides[0])
+            self.register_buffer("maps_v", sides[1])
+            self.maps = None
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        if self.maps is not None:
+            return self.maps[0], self.maps[1]
+        return self.maps_u, self.maps_v
+
+    @staticmethod
+    def _padded(layout: StalkLayout, edges: Tensor, side: int, value) -> Tensor:
+        name = "F_u" if side == 0 else "F_v"
+        count = edges.shape[1]
+        nodes = edges[side].tolist()
+        if isinstance(value, Tensor) and value.dim() == 3:
+            expected = (count, layout.max_edge_dim, layout.max_node_dim)
+            if not layout.uniform or tuple(value.shape) != expected:
+                raise ValueError(f"CellularSheaf: fixed {name} must have shape {list(expected)}, got {list(value.shape)}")
+            if not torch.isfinite(value).all():
+                raise ValueError(f"CellularSheaf: fixed {name} has non-finite entries")
+            return value
+        if len(value) != count:
+            raise ValueError(f"CellularSheaf: fixed {name} has {len(value)} matrices for {count} edges")
+        rows = []
+        for e, matrix in enumerate(value):
+            matrix = torch.as_tensor(matrix)
+            shape = (layout.edge_dims[e], layout.node_dims[nodes[e]])
+            if tuple(matrix.shape) != shape:
+                raise ValueError(f"CellularSheaf: fixed {name}[{e}] must have shape {list(shape)}, got {list(matrix.shape)}")
+            rows.append(nn.functional.pad(matrix, (0, layout.max_node_dim - shape[1], 0, layout.max_edge_dim - shape[0])))
+        if not rows:
+            return torch.zeros(0, layout.max_edge_dim, layout.max_node_dim)
+        stacked = torch.stack(rows)
+        if not torch.isfinite(stacked).all():
+            raise ValueError(f"CellularSheaf: fixed {name} has non-finite entries")
+        return stacked
+
+
+def make_maps(kind, layout: StalkLayout, edges: Tensor, init: str = "identity") -> RestrictionMaps:
+    """The :class:`RestrictionMaps` for a kind name or a fixed ``(F_u, F_v)`` pair."""
+    if init not in ("identity", "random"):
+        raise ValueError(f"CellularSheaf: init must be 'identity' or 'random', got {init!r}")
+    if isinstance(kind, str):
+        classes = {"identity": IdentityMaps, "diagonal": DiagonalMaps, "orthogonal": OrthogonalMaps, "general": GeneralMaps}
+        if kind not in classes:
+            raise ValueError(f"CellularSheaf: unknown maps kind {kind!r}; expected one of {MAP_KINDS} or a pair of tensors")
+        if kind == "identity":
+            return IdentityMaps(layout, edges)
+        return classes[kind](layout, edges, init=init)
+    return FixedMaps(layout, edges, kind)

@@ -1,0 +1,96 @@
+r"""Sparse (COO) matrices of a sheaf on the flat cochains, assembled without Python loops.
+
+Block rows and columns follow the flat layout: node ``w``'s block starts at
+``node_offsets[w]``, edge ``e``'s at ``edge_offsets[e]``.
+
+.. math::
+    \delta = \big[\,\ldots\; -F_u \;\ldots\; F_v \;\ldots\,\big]_e, \qquad
+    L = \delta^\top\delta:\quad L_{ww} = D_w = \sum_{e \ni w} F_{w}^\top F_{w},\quad
+    L_{uv} = -F_u^\top F_v,
+
+    \tilde L = D^{-1/2} L D^{-1/2} \quad(\text{pseudo-inverse root of each block } D_w;
+    \text{spectrum in } [0, 2]).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from sheafpolicy.sheaf.operators import degree_blocks
+from sheafpolicy.sheaf.stalks import StalkLayout
+
+
+def block_coo(
+    blocks: Tensor,
+    row_offsets: Tensor,
+    col_offsets: Tensor,
+    row_mask: Tensor,
+    col_mask: Tensor,
+    shape: tuple[int, int],
+) -> Tensor:
+    """Sparse matrix from ``K`` padded blocks ``[K, R, C]`` placed at the given offsets.
+
+    ``row_mask [K, R]`` / ``col_mask [K, C]`` mark which padded rows / columns exist.
+    Duplicate positions are summed (``coalesce``).
+    """
+    k, r, c = blocks.shape
+    rows = row_offsets[:, None, None] + torch.arange(r)[None, :, None]
+    cols = col_offsets[:, None, None] + torch.arange(c)[None, None, :]
+    keep = row_mask[:, :, None] & col_mask[:, None, :]
+    index = torch.stack([rows.expand(k, r, c)[keep], cols.expand(k, r, c)[keep]])
+    return torch.sparse_coo_tensor(index, blocks[keep], shape, check_invariants=False).coalesce()
+
+
+def _maps_or_eye(maps: tuple[Tensor, Tensor] | None, layout: StalkLayout, num_edges: int, like: Tensor):
+    if maps is not None:
+        return maps
+    eye = torch.eye(layout.max_edge_dim, layout.max_node_dim, dtype=like.dtype, device=like.device)
+    return eye.expand(num_edges, -1, -1), eye.expand(num_edges, -1, -1)
+
+
+def coboundary_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor) -> Tensor:
+    """``δ`` as a sparse ``[sum d_e, sum d_u]`` matrix."""
+    f_u, f_v = _maps_or_eye(maps, layout, edges.shape[1], like)
+    blocks = torch.cat([-f_u, f_v])
+    nodes = torch.cat([edges[0], edges[1]])
+    edge_ids = torch.arange(edges.shape[1]).repeat(2)
+    return block_coo(
+        blocks,
+        layout.edge_offsets[edge_ids],
+        layout.node_offsets[nodes],
+        layout.edge_mask[edge_ids],
+        layout.node_mask[nodes],
+        (layout.edge_total, layout.node_total),
+    )
+
+
+def inverse_sqrt_blocks(blocks: Tensor, rtol: float = 1e-6) -> Tensor:
+    """Pseudo-inverse square root of symmetric PSD blocks ``[N, D, D]`` (zero on their kernel)."""
+    values, vectors = torch.linalg.eigh(blocks)
+    cutoff = rtol * values.abs().amax(dim=-1, keepdim=True).clamp_min(1e-30)
+    inv_sqrt = torch.where(values > cutoff, values.clamp_min(1e-30).rsqrt(), torch.zeros_like(values))
+    return vectors @ torch.diag_embed(inv_sqrt) @ vectors.transpose(-1, -2)
+
+
+def laplacian_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor, normalized: bool = False) -> Tensor:
+    """``L`` (or ``D^{-1/2} L D^{-1/2}``) as a sparse ``[sum d_u, sum d_u]`` matrix."""
+    n = layout.node_mask.shape[0]
+    diag = degree_blocks(edges, maps, n, layout.max_node_dim, like)
+    f_u, f_v = _maps_or_eye(maps, layout, edges.shape[1], like)
+    off = -f_u.transpose(-1, -2) @ f_v  # [E, D, D], block (u, v)
+    if normalized:
+        root = inverse_sqrt_blocks(diag)
+        off = root[edges[0]] @ off @ root[edges[1]]
+        diag = root @ diag @ root
+    blocks = torch.cat([diag, off, off.transpose(-1, -2)])
+    rows = torch.cat([torch.arange(n), edges[0], edges[1]])
+    cols = torch.cat([torch.arange(n), edges[1], edges[0]])
+    return block_coo(
+        blocks,
+        layout.node_offsets[rows],
+        layout.node_offsets[cols],
+        layout.node_mask[rows],
+        layout.node_mask[cols],
+        (layout.node_total, layout.node_total),
+    )

@@ -1,0 +1,338 @@
+"""Run configuration: a dataclass loaded from YAML / TOML / JSON, overridden by ``key=value``.
+
+Every value is checked against the dataclass field's type: an unknown key or a value of the
+wrong type raises ``ValueError`` / ``TypeError`` naming the key. Strings from the command line
+are parsed for the target type (``steps=200`` -> ``int``, ``betas=0.9,0.999`` -> tuple,
+``grad_clip=none`` -> ``None``); values from files must already have the right type (an
+``int`` is accepted where a ``float`` is expected, nothing else is converted).
+
+The ``policy`` section is a mapping of overrides for the policy layer's ``PolicyConfig``; it is
+checked against that dataclass with :func:`check_mapping` by whoever builds the policy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+__all__ = [
+    "TrainConfig",
+    "check_mapping",
+    "load_config",
+    "parse_overrides",
+    "save_config",
+]
+
+METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs besides the dataset's contents; saved as ``config.json``."""
+
+    task: str = "pusht2"
+    method: Literal["cdp", "nddp", "ncddp", "latenttom", "latenttom_sl"] = "latenttom"
+    data: str = ""
+    seed: int = 0
+    steps: int = 2000
+    batch_size: int = 32
+    # AdamW and the cosine schedule with linear warm-up (Diffusion Policy's defaults).
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.95, 0.999)
+    weight_decay: float = 1e-6
+    warmup_steps: int = 500
+    # Global gradient-norm clipping; None turns it off.
+    grad_clip: float | None = 1.0
+    # EMA of the weights (power 0.75, max decay 0.9999 as in Diffusion Policy); evaluation uses it.
+    ema: bool = True
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    log_every: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    num_workers: int = 0
+    torch_threads: int = 1
+    progress: bool = True
+    policy: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"config: {name} must be >= 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "num_workers", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"config: {name} must be >= 0, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"config: lr must be a positive finite number, got {self.lr}")
+        if not all(0.0 <= b < 1.0 for b in self.betas):
+            raise ValueError(f"config: betas must lie in [0, 1), got {self.betas}")
+        if self.weight_decay < 0:
+            raise ValueError(f"config: weight_decay must be >= 0, got {self.weight_decay}")
+        if self.grad_clip is not None and not self.grad_clip > 0:
+            raise ValueError(f"config: grad_clip must be > 0 or none, got {self.grad_clip}")
+        if not 0.0 < self.ema_max_decay < 1.0:
+            raise ValueError(f"config: ema_max_decay must lie in (0, 1), got {self.ema_max_decay}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        return cls(**check_mapping(cls, data, where="config"))
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return TrainConfig.from_dict({**self.to_dict(), **changes})
+
+
+def _to_plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _to_plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_plain(v) for v in value]
+    return value
+
+
+# --------------------------------------------------------------------------- type checking
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _parse_text(text: str, tp: Any, key: str) -> Any:
+    """Parse a command-line string for the type ``tp``."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if type(None) in args and text.strip().lower() in ("none", "null", "~"):
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _parse_text(text, arg, key)
+            except (TypeError, ValueError):
+                continue
+        raise TypeError(f"{key}: cannot read {text!r} as {_type_name(tp)}")
+    if tp is bool:
+        lowered = text.strip().lower()
+        if lowered in ("true", "yes", "on", "1"):
+            return True
+        if lowered in ("false", "no", "off", "0"):
+            return False
+        raise TypeError(f"{key}: expected a bool (true/false), got {text!r}")
+    if tp is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise TypeError(f"{key}: expected an int, got {text!r}") from None
+    if tp is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise TypeError(f"{key}: expected a float, got {text!r}") from None
+    if tp is str or tp is Any:
+        return text if tp is str else yaml.safe_load(text)
+    if origin is Literal:
+        return text
+    if origin in (tuple, list):
+        stripped = text.strip()
+        if stripped.startswith("["):
+            items = yaml.safe_load(stripped)
+            return _check_value(items, tp, key)
+        parts = [p.strip() for p in stripped.split(",") if p.strip()]
+        inner = args[0] if args else Any
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(parts) != len(args):
+                raise TypeError(f"{key}: expected {len(args)} comma-separated values, got {text!r}")
+            return tuple(_parse_text(p, a, key) for p, a in zip(parts, args))
+        return origin(_parse_text(p, inner, key) for p in parts)
+    if origin is dict or tp is dict:
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            value = None
+        if not isinstance(value, dict):
+            raise TypeError(f"{key}: expected a mapping such as {{a: 1}}, got {text!r}")
+        return value
+    raise TypeError(f"{key}: no command-line parser for type {_type_name(tp)}")
+
+
+def _check_value(value: Any, tp: Any, key: str) -> Any:
+    """Check (and normalise: list -> tuple, int -> float) a value read from a file."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _check_value(value, arg, key)
+            except TypeError:
+                continue
+        raise TypeError(f"{key}: expected {_type_name(tp)}, got {type(value).__name__} {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{key}: must be one of {', '.join(map(str, args))}; got {value!r}")
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise TypeError(f"{key}: expected a bool, got {type(value).__name__} {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"{key}: expected an int, got {type(value).__name__} {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"{key}: expected a float, got {type(value).__name__} {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise TypeError(f"{key}: expected a string, got {type(value).__name__} {value!r}")
+        return value
+    if origin in (tuple, list) or tp in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{key}: expected a list, got {type(value).__name__} {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise TypeError(f"{key}: expected {len(args)} values, got {len(value)}")
+            return tuple(_check_value(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        inner = args[0] if args else Any
+        items = [_check_value(v, inner, f"{key}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if (origin or tp) is tuple else items
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"{key}: expected a mapping, got {type(value).__name__} {value!r}")
+        value_type = args[1] if len(args) == 2 else Any
+        return {k: _check_value(v, value_type, f"{key}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise TypeError(f"{key}: expected a mapping for {tp.__name__}, got {value!r}")
+        return tp(**check_mapping(tp, value, where=key))
+    if isinstance(tp, type):
+        if not isinstance(value, tp):
+            raise TypeError(f"{key}: expected {tp.__name__}, got {type(value).__name__} {value!r}")
+        return value
+    return value
+
+
+def check_mapping(cls: type, mapping: dict[str, Any], *, where: str = "config", from_text: bool = False) -> dict[str, Any]:
+    """Check ``mapping`` against the fields of dataclass ``cls``; return the checked values.
+
+    ``from_text=True`` parses string values (command-line overrides) for the field's type.
+    Raises ``ValueError`` for an unknown key, ``TypeError`` for a value of the wrong type.
+    """
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls) if f.init}
+    checked = {}
+    for key, value in mapping.items():
+        if key not in fields:
+            raise ValueError(
+                f"{where}: unknown key {key!r} for {cls.__name__}; known keys: {', '.join(sorted(fields))}"
+            )
+        name = f"{where}.{key}"
+        tp = hints[key]
+        if from_text and isinstance(value, str):
+            value = _parse_text(value, tp, name)
+        checked[key] = _check_value(value, tp, name)
+    return checked
+
+
+# --------------------------------------------------------------------------- files and overrides
+
+
+def _read_file(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    suffix = path.suffix.lower()
+    text = path.read_text()
+    try:
+        if suffix in (".yaml", ".yml"):
+            data = yaml.safe_load(text)
+        elif suffix == ".toml":
+            data = tomllib.loads(text)
+        elif suffix == ".json":
+            data = json.loads(text)
+        else:
+            raise ValueError(f"config file {path}: unknown format {suffix!r} (use .yaml, .yml, .toml or .json)")
+    except (yaml.YAMLError, tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"config file {path}: cannot parse: {exc}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"config file {path}: the top level must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["steps=10", "policy.horizon=16"]`` -> ``{"steps": "10", "policy": {"horizon": "16"}}``."""
+    result: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        parts = key.split(".")
+        node = result
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"override {item!r} conflicts with an earlier override of {part!r}")
+        node[parts[-1]] = value
+    return result
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in extra.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def load_config(
+    path: str | Path | None = None,
+    overrides: list[str] | None = None,
+    base: dict[str, Any] | None = None,
+    policy_config_cls: type | None = None,
+) -> TrainConfig:
+    """Defaults <- ``base`` <- the file at ``path`` <- ``key=value`` overrides.
+
+    With ``policy_config_cls`` the ``policy`` section is checked against that dataclass too.
+    """
+    data = dict(base or {})
+    if path is not None:
+        data = _merge(data, _read_file(path))
+    data = check_mapping(TrainConfig, data, where="config")
+    text = parse_overrides(overrides or [])
+    policy_text = text.pop("policy", {})
+    data = _merge(data, check_mapping(TrainConfig, text, where="override", from_text=True))
+    policy = dict(data.get("policy", {}))
+    if policy_config_cls is not None:
+        policy = check_mapping(policy_config_cls, policy, where="config.policy")
+        policy.update(check_mapping(policy_config_cls, policy_text, where="override policy", from_text=True))
+    else:
+        policy.update(policy_text)
+    data["policy"] = policy
+    return TrainConfig(**data)
+
+
+def save_config(config: TrainConfig, path: str | Path) -> None:
+    """Write the config as JSON (temp file + ``os.replace``)."""
+    from sheafpolicy.train.checkpoint import atomic_write_text
+
+    atomic_write_text(Path(path), json.dumps(config.to_dict(), indent=2, sort_keys=True) + "\n")

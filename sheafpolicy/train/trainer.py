@@ -1,0 +1,213 @@
+"""The training loop: AdamW + cosine warm-up schedule + EMA + gradient clipping, resumable.
+
+One optimizer step ``s`` (0-based) does::
+
+    batch  = dataset[sampler.batch(s)]              # StepBatchSampler: a function of (seed, s)
+    loss   = policy.compute_loss(batch)["loss"]
+    loss.backward(); clip_grad_norm_(grad_clip); AdamW.step(); lr_scheduler.step(); ema.step(policy)
+
+Checkpoints (every ``checkpoint_every`` steps and at the end) hold the model, EMA and
+optimizer tensors (safetensors) and the step, config, scheduler state and RNG states (JSON),
+so ``fit(resume=True)`` continues with bit-identical losses on CPU.
+The policy is anything with ``compute_loss(batch) -> {"loss": tensor, ...}`` (the policy
+layer's ``LatentToMPolicy``; tests use a small stand-in).
+"""
+
+from __future__ import annotations
+
+import random
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from sheafpolicy.train.checkpoint import (
+    checkpoint_dir,
+    latest_checkpoint,
+    list_checkpoints,
+    load_checkpoint,
+    save_checkpoint,
+)
+from sheafpolicy.train.config import TrainConfig, save_config
+from sheafpolicy.train.metrics import MetricsLogger
+from sheafpolicy.train.sampler import StepBatchSampler
+from sheafpolicy.train.state import (
+    capture_rng_state,
+    optimizer_from_payload,
+    optimizer_to_payload,
+    restore_rng_state,
+)
+
+__all__ = ["Trainer", "seed_everything"]
+
+#: config keys a resumed run may change (they do not change the numbers it computes).
+RESUMABLE_CHANGES = frozenset({"progress", "num_workers", "log_every", "checkpoint_every", "keep_checkpoints"})
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, NumPy and torch (CPU) global generators."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _make_ema(policy: nn.Module, config: TrainConfig):
+    from sheafpolicy.nn.ema import EMAModel  # the nn layer's EMA (power / max-decay warm-up)
+
+    return EMAModel(policy, power=config.ema_power, max_value=config.ema_max_decay)
+
+
+class Trainer:
+    """Trains ``policy`` on ``dataset`` into ``run_dir`` (``config.json``, ``metrics.csv``, ``checkpoints/``).
+
+    extra_state: JSON-able facts stored in every checkpoint (e.g. the policy config and the
+    dataset's meta) so that evaluation can rebuild the policy without the training script.
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        policy: nn.Module,
+        dataset: Dataset,
+        run_dir: str | Path,
+        extra_state: dict[str, Any] | None = None,
+        collate_fn: Callable | None = None,
+    ):
+        if not callable(getattr(policy, "compute_loss", None)):
+            raise TypeError(f"{type(policy).__name__} has no compute_loss(batch) method")
+        self.config = config
+        self.policy = policy
+        self.dataset = dataset
+        self.run_dir = Path(run_dir)
+        self.extra_state = dict(extra_state or {})
+        self.collate_fn = collate_fn
+        self.optimizer = torch.optim.AdamW(
+            policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+        )
+        self.lr_scheduler = get_cosine_schedule_with_warmup(self.optimizer, config.warmup_steps, config.steps)
+        self.ema = _make_ema(policy, config) if config.ema else None
+        self.step = 0
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def save(self) -> Path:
+        """Write the checkpoint of the current step; keeps the newest ``keep_checkpoints``."""
+        opt_tensors, opt_json = optimizer_to_payload(self.optimizer.state_dict())
+        tensors = {"model": self.policy.state_dict(), "optimizer": opt_tensors}
+        state: dict[str, Any] = {
+            "step": self.step,
+            "config": self.config.to_dict(),
+            "optimizer": opt_json,
+            "lr_scheduler": self.lr_scheduler.state_dict(),
+            "rng": capture_rng_state(),
+            **self.extra_state,
+        }
+        if self.ema is not None:
+            ema_tensors, ema_json = self._ema_payload()
+            tensors["ema"] = ema_tensors
+            state["ema"] = ema_json
+        path = save_checkpoint(checkpoint_dir(self.run_dir, self.step), tensors, state)
+        for _, old in list_checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+        return path
+
+    def _ema_payload(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+        return self.ema.averaged_model.state_dict(), {"optimization_step": int(self.ema.optimization_step)}
+
+    def load(self, path: str | Path | None = None) -> Path:
+        """Restore everything from a checkpoint (default: the run's newest)."""
+        path = latest_checkpoint(self.run_dir) if path is None else Path(path)
+        tensors, state = load_checkpoint(path)
+        saved = TrainConfig.from_dict(state["config"]).to_dict()
+        current = self.config.to_dict()
+        changed = sorted(k for k in current if current[k] != saved.get(k) and k not in RESUMABLE_CHANGES)
+        if changed:
+            diffs = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in changed)
+            raise ValueError(f"cannot resume {path}: the config differs in {diffs}")
+        self.policy.load_state_dict(tensors["model"], strict=True)
+        self.optimizer.load_state_dict(optimizer_from_payload(tensors["optimizer"], state["optimizer"]))
+        self.lr_scheduler.load_state_dict(state["lr_scheduler"])
+        if self.ema is not None:
+            if "ema" not in tensors:
+                raise ValueError(f"cannot resume {path}: it has no EMA weights but the config asks for EMA")
+            self.ema.averaged_model.load_state_dict(tensors["ema"], strict=True)
+            self.ema.optimization_step = state["ema"]["optimization_step"]
+        restore_rng_state(state["rng"])
+        self.step = int(state["step"])
+        return path
+
+    # ------------------------------------------------------------------ the loop
+
+    def _loader(self) -> DataLoader:
+        sampler = StepBatchSampler(
+            len(self.dataset), self.config.batch_size, self.config.seed, self.config.steps, start_step=self.step
+        )
+        kwargs = {} if self.collate_fn is None else {"collate_fn": self.collate_fn}
+        return DataLoader(self.dataset, batch_sampler=sampler, num_workers=self.config.num_workers, **kwargs)
+
+    def fit(self, resume: bool = False, stop_at: int | None = None) -> list[float]:
+        """Train to ``config.steps`` (or stop after step ``stop_at``); returns the losses of the steps run.
+
+        resume: continue from the newest checkpoint in ``run_dir`` instead of starting fresh.
+        """
+        config = self.config
+        torch.set_num_threads(config.torch_threads)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if resume:
+            self.load()
+        else:
+            if list_checkpoints(self.run_dir):
+                raise FileExistsError(f"{self.run_dir} already holds checkpoints; pass resume=True (--resume) or use a new directory")
+            seed_everything(config.seed)
+        save_config(config, self.run_dir / "config.json")
+        end = config.steps if stop_at is None else min(stop_at, config.steps)
+        logger = MetricsLogger(self.run_dir / "metrics.csv", resume_step=self.step if resume else None)
+        losses: list[float] = []
+        bar = tqdm(total=end, initial=self.step, disable=not config.progress, desc=f"train {config.method}", unit="step")
+        self.policy.train()
+        try:
+            loader = iter(self._loader()) if self.step < end else iter(())
+            while self.step < end:
+                started = time.perf_counter()
+                batch = next(loader)
+                values = self.train_step(batch)
+                rate = config.batch_size / max(time.perf_counter() - started, 1e-9)
+                losses.append(values["loss"])
+                if self.step % config.log_every == 0 or self.step == end:
+                    logger.log(self.step, {**values, "samples_per_s": rate})
+                bar.update(1)
+                bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}", samples_s=f"{rate:.0f}")
+                if self.step % config.checkpoint_every == 0 or self.step == end:
+                    self.save()
+        finally:
+            bar.close()
+            logger.close()
+        return losses
+
+    def train_step(self, batch: Any) -> dict[str, float]:
+        """One optimizer step on ``batch``; returns the loss terms and the lr it used."""
+        lr = self.optimizer.param_groups[0]["lr"]
+        out = self.policy.compute_loss(batch)
+        loss = out["loss"]
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"the loss is {loss.item()} at step {self.step}; lower lr or check the data")
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        values = {name: float(v.detach()) for name, v in out.items()}
+        if self.config.grad_clip is not None:
+            values["grad_norm"] = float(nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip))
+        self.optimizer.step()
+        self.lr_scheduler.step()
+        if self.ema is not None:
+            self.ema.step(self.policy)
+        self.step += 1
+        values["lr"] = lr
+        return values

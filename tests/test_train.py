@@ -1,0 +1,268 @@
+"""Trainer, checkpoints, configs and the sampler (CPU, tiny stand-in model, seconds)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from torch import nn
+
+from sheafpolicy.train import CheckpointError, TrainConfig, Trainer, load_checkpoint, load_config, save_checkpoint
+from sheafpolicy.train.checkpoint import latest_checkpoint
+from sheafpolicy.train.metrics import read_metrics
+from sheafpolicy.train.sampler import StepBatchSampler
+from sheafpolicy.train.state import capture_rng_state, optimizer_from_payload, optimizer_to_payload, restore_rng_state
+
+AGENTS = ("arm0", "arm1")
+N_OBS, HORIZON, EGO, CON, ACT = 2, 4, 3, 5, 2
+
+
+class SyntheticSequences(torch.utils.data.Dataset):
+    """Items in the batch layout of docs/architecture.md (no batch dim), fixed by a seed."""
+
+    def __init__(self, n: int = 24, seed: int = 0):
+        g = torch.Generator().manual_seed(seed)
+        self.items = [
+            {
+                "obs": {a: {"ego/eef": torch.randn(N_OBS, EGO, generator=g), "con/state": torch.randn(N_OBS, CON, generator=g)} for a in AGENTS},
+                "action": {a: torch.randn(HORIZON, ACT, generator=g) for a in AGENTS},
+            }
+            for _ in range(n)
+        ]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int):
+        return self.items[i]
+
+
+class TinyPolicy(nn.Module):
+    """A stand-in with the policy interface: epsilon-prediction MSE with dropout (uses the RNG)."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(N_OBS * (EGO + CON) + HORIZON * ACT, 16), nn.ReLU(), nn.Dropout(0.2), nn.Linear(16, HORIZON * ACT)
+        )
+
+    def compute_loss(self, batch):
+        losses = []
+        for a in AGENTS:
+            obs = torch.cat([batch["obs"][a]["ego/eef"], batch["obs"][a]["con/state"]], -1).flatten(1)
+            action = batch["action"][a].flatten(1)
+            noise = torch.randn_like(action)
+            losses.append(nn.functional.mse_loss(self.net(torch.cat([obs, action + noise], -1)), noise))
+        return {"loss": sum(losses), "loss_arm0": losses[0]}
+
+
+def tiny_config(**changes) -> TrainConfig:
+    base = dict(steps=8, batch_size=5, warmup_steps=2, log_every=1, checkpoint_every=3, progress=False, ema=False, lr=1e-2)
+    return TrainConfig(**{**base, **changes})
+
+
+def train(run_dir: Path, config: TrainConfig, resume: bool = False, stop_at: int | None = None) -> list[float]:
+    torch.manual_seed(123)  # the model's initial weights; a resumed run overwrites them
+    return Trainer(config, TinyPolicy(), SyntheticSequences(), run_dir).fit(resume=resume, stop_at=stop_at)
+
+
+# ---------------------------------------------------------------- resume
+
+
+def test_resumed_run_gives_bit_identical_losses(tmp_path):
+    config = tiny_config()
+    full = train(tmp_path / "full", config)
+    first = train(tmp_path / "split", config, stop_at=5)
+    second = train(tmp_path / "split", config, resume=True)
+    assert len(full) == 8 and len(first) == 5 and len(second) == 3
+    assert first + second == full  # float equality: bit-exact
+    rows_full = read_metrics(tmp_path / "full" / "metrics.csv")
+    rows_split = read_metrics(tmp_path / "split" / "metrics.csv")
+    assert [r["loss"] for r in rows_split] == [r["loss"] for r in rows_full]
+    a, _ = load_checkpoint(latest_checkpoint(tmp_path / "full"))
+    b, _ = load_checkpoint(latest_checkpoint(tmp_path / "split"))
+    for name, tensor in a["model"].items():
+        assert torch.equal(tensor, b["model"][name]), name
+
+
+def test_resume_from_a_mid_interval_stop_replays_from_the_last_checkpoint(tmp_path):
+    config = tiny_config(checkpoint_every=4)
+    full = train(tmp_path / "full", config)
+    train(tmp_path / "split", config, stop_at=6)  # checkpoints at 4 and 6 (the stop)
+    # simulate a crash after step 4: remove the checkpoint written at the stop
+    import shutil
+
+    shutil.rmtree(tmp_path / "split" / "checkpoints" / "step_00000006")
+    resumed = train(tmp_path / "split", config, resume=True)
+    assert resumed == full[4:]
+    assert [r["step"] for r in read_metrics(tmp_path / "split" / "metrics.csv")] == list(range(1, 9))
+
+
+def test_fresh_run_refuses_a_directory_with_checkpoints(tmp_path):
+    config = tiny_config(steps=3)
+    train(tmp_path, config)
+    with pytest.raises(FileExistsError, match="resume"):
+        train(tmp_path, config)
+
+
+def test_resume_with_a_different_config_is_an_error(tmp_path):
+    train(tmp_path, tiny_config(steps=3))
+    with pytest.raises(ValueError, match="lr"):
+        train(tmp_path, tiny_config(steps=3, lr=0.5), resume=True)
+
+
+def test_loss_goes_down_and_lr_follows_warmup(tmp_path):
+    config = tiny_config(steps=60, warmup_steps=5, checkpoint_every=60, lr=3e-2)
+    losses = train(tmp_path, config)
+    assert sum(losses[-10:]) < sum(losses[:10])
+    lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.csv")]
+    assert lrs[0] == 0.0 and lrs[5] == pytest.approx(3e-2) and lrs[-1] < 1e-3
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert TrainConfig.from_dict(saved) == config
+
+
+def test_gradient_clipping_bounds_the_update(tmp_path):
+    config = tiny_config(steps=1, warmup_steps=0, grad_clip=1e-3)
+    trainer = Trainer(config, TinyPolicy(), SyntheticSequences(), tmp_path)
+    trainer.fit()
+    assert read_metrics(tmp_path / "metrics.csv")[0]["grad_norm"] > 1e-3  # the norm before clipping
+    for p in trainer.policy.parameters():
+        assert p.grad is None or p.grad.norm() <= 1e-3 + 1e-9
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def _checkpoint(tmp_path) -> Path:
+    return save_checkpoint(
+        tmp_path / "ckpt", {"model": {"w": torch.arange(1000, dtype=torch.float32)}}, {"step": 3, "note": "x"}
+    )
+
+
+def test_checkpoint_round_trip(tmp_path):
+    tensors, state = load_checkpoint(_checkpoint(tmp_path))
+    assert torch.equal(tensors["model"]["w"], torch.arange(1000, dtype=torch.float32))
+    assert state == {"step": 3, "note": "x"}
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp leftovers
+
+
+def test_truncated_checkpoint_is_a_clear_error(tmp_path):
+    path = _checkpoint(tmp_path)
+    data = (path / "model.safetensors").read_bytes()
+    (path / "model.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated"):
+        load_checkpoint(path)
+
+
+def test_corrupted_checkpoint_is_a_clear_error(tmp_path):
+    path = _checkpoint(tmp_path)
+    data = bytearray((path / "model.safetensors").read_bytes())
+    data[-5] ^= 0xFF
+    (path / "model.safetensors").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="corrupted"):
+        load_checkpoint(path)
+
+
+def test_checkpoint_without_manifest_is_incomplete(tmp_path):
+    path = _checkpoint(tmp_path)
+    (path / "manifest.json").unlink()
+    with pytest.raises(CheckpointError, match="incomplete"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "nothing")
+
+
+def test_optimizer_and_rng_payloads_round_trip():
+    model = nn.Linear(3, 2)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, betas=(0.9, 0.99))
+    model(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    tensors, meta = optimizer_to_payload(opt.state_dict())
+    restored = optimizer_from_payload(tensors, json.loads(json.dumps(meta)))
+    fresh = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    fresh.load_state_dict(restored)
+    for key, value in opt.state_dict()["state"][0].items():
+        assert torch.equal(value, fresh.state_dict()["state"][0][key])
+    assert fresh.param_groups[0]["betas"] == (0.9, 0.99)
+    state = json.loads(json.dumps(capture_rng_state()))
+    expected = (torch.rand(3), __import__("numpy").random.rand(), __import__("random").random())
+    restore_rng_state(state)
+    assert torch.equal(torch.rand(3), expected[0])
+    assert __import__("numpy").random.rand() == expected[1]
+    assert __import__("random").random() == expected[2]
+
+
+# ---------------------------------------------------------------- sampler
+
+
+def test_sampler_is_a_function_of_seed_and_step():
+    full = list(StepBatchSampler(10, 4, seed=1, total_steps=6))
+    assert list(StepBatchSampler(10, 4, seed=1, total_steps=6, start_step=3)) == full[3:]
+    stream = sum(full, [])
+    assert sorted(stream[:10]) == list(range(10)) and sorted(stream[10:20]) == list(range(10))
+    assert stream[:10] != stream[10:20]  # a new permutation each epoch
+    assert sum(StepBatchSampler(10, 4, seed=2, total_steps=6), []) != stream
+
+
+# ---------------------------------------------------------------- configs
+
+
+def test_config_from_yaml_toml_and_overrides(tmp_path):
+    (tmp_path / "c.yaml").write_text("steps: 7\nlr: 0.001\nbetas: [0.9, 0.99]\npolicy: {horizon: 8}\n")
+    (tmp_path / "c.toml").write_text("steps = 7\nlr = 1e-3\nbetas = [0.9, 0.99]\n[policy]\nhorizon = 8\n")
+    for name in ("c.yaml", "c.toml"):
+        config = load_config(tmp_path / name, ["batch_size=3", "grad_clip=none", "policy.n_obs_steps=2", "method=nddp"])
+        assert config.steps == 7 and config.lr == 1e-3 and config.betas == (0.9, 0.99)
+        assert config.batch_size == 3 and config.grad_clip is None and config.method == "nddp"
+        assert config.policy == {"horizon": 8, "n_obs_steps": "2"}  # unchecked without a policy config class
+    assert load_config(None, ["lr=3e-4", "betas=0.5,0.6", "ema=false"]).betas == (0.5, 0.6)
+
+
+@pytest.mark.parametrize(
+    "overrides, error, match",
+    [
+        (["stpes=3"], ValueError, "unknown key 'stpes'"),
+        (["steps=three"], TypeError, "steps: expected an int"),
+        (["lr=fast"], TypeError, "lr: expected a float"),
+        (["ema=maybe"], TypeError, "ema: expected a bool"),
+        (["method=magic"], ValueError, "method: must be one of"),
+        (["betas=0.9"], TypeError, "betas: expected 2"),
+        (["steps=0"], ValueError, "steps must be >= 1"),
+        (["steps"], ValueError, "key=value"),
+    ],
+)
+def test_bad_overrides_are_clear_errors(overrides, error, match):
+    with pytest.raises(error, match=match):
+        load_config(None, overrides)
+
+
+def test_bad_config_file_values_are_clear_errors(tmp_path):
+    (tmp_path / "a.yaml").write_text("steps: 2.5\n")
+    with pytest.raises(TypeError, match="config.steps: expected an int"):
+        load_config(tmp_path / "a.yaml")
+    (tmp_path / "b.yaml").write_text("bogus: 1\n")
+    with pytest.raises(ValueError, match="unknown key 'bogus'"):
+        load_config(tmp_path / "b.yaml")
+    (tmp_path / "c.txt").write_text("steps: 1\n")
+    with pytest.raises(ValueError, match="unknown format"):
+        load_config(tmp_path / "c.txt")
+    with pytest.raises(FileNotFoundError):
+        load_config(tmp_path / "missing.yaml")
+
+
+def test_policy_section_is_checked_against_the_policy_config():
+    from dataclasses import dataclass
+
+    @dataclass
+    class FakePolicyConfig:
+        horizon: int = 16
+        down_dims: tuple[int, ...] = (64, 128)
+
+    config = load_config(None, ["policy.horizon=8", "policy.down_dims=32,64,128"], policy_config_cls=FakePolicyConfig)
+    assert config.policy == {"horizon": 8, "down_dims": (32, 64, 128)}
+    with pytest.raises(ValueError, match="unknown key 'horizn'"):
+        load_config(None, ["policy.horizn=8"], policy_config_cls=FakePolicyConfig)
+    with pytest.raises(TypeError, match="horizon: expected an int"):
+        load_config(None, ["policy.horizon=long"], policy_config_cls=FakePolicyConfig)
