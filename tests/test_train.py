@@ -1,4 +1,4 @@
-"""Trainer, checkpoints, configs and the sampler (CPU, tiny stand-in model, seconds)."""
+"""Trainer, checkpoints, configs and the sampler (CPU, the real policy at a toy size, seconds)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch import nn
 
+from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
 from sheafpolicy.train import CheckpointError, TrainConfig, Trainer, load_checkpoint, load_config, save_checkpoint
 from sheafpolicy.train.checkpoint import latest_checkpoint
 from sheafpolicy.train.metrics import read_metrics
@@ -39,33 +40,32 @@ class SyntheticSequences(torch.utils.data.Dataset):
         return self.items[i]
 
 
-class TinyPolicy(nn.Module):
-    """A stand-in with the policy interface: epsilon-prediction MSE with dropout (uses the RNG)."""
-
-    def __init__(self):
-        super().__init__()
-        self.net = nn.Sequential(
-            nn.Linear(N_OBS * (EGO + CON) + HORIZON * ACT, 16), nn.ReLU(), nn.Dropout(0.2), nn.Linear(16, HORIZON * ACT)
-        )
-
-    def compute_loss(self, batch):
-        losses = []
-        for a in AGENTS:
-            obs = torch.cat([batch["obs"][a]["ego/eef"], batch["obs"][a]["con/state"]], -1).flatten(1)
-            action = batch["action"][a].flatten(1)
-            noise = torch.randn_like(action)
-            losses.append(nn.functional.mse_loss(self.net(torch.cat([obs, action + noise], -1)), noise))
-        return {"loss": sum(losses), "loss_arm0": losses[0]}
+def tiny_policy(method: str = "latenttom") -> LatentToMPolicy:
+    """The real policy at a toy size (its compute_loss draws noise and timesteps from the RNG)."""
+    config = PolicyConfig(
+        method=method, agents=list(AGENTS), edges=[[0, 1]],
+        obs_shapes={a: {"ego/eef": (EGO,), "con/state": (CON,)} for a in AGENTS},
+        action_dims={a: ACT for a in AGENTS}, horizon=HORIZON, n_obs_steps=N_OBS, n_action_steps=2,
+        ego_dim=4, con_dim=4, encoder_hidden=(8,), down_dims=(8, 16), diffusion_step_embed_dim=8,
+        tom_hidden=(8,), confidence_hidden=8, num_inference_steps=2,
+    )
+    policy = LatentToMPolicy(config)
+    data = SyntheticSequences()
+    policy.fit_normalizer({
+        "obs": {a: {k: torch.cat([it["obs"][a][k] for it in data.items]) for k in ("ego/eef", "con/state")} for a in AGENTS},
+        "action": {a: torch.cat([it["action"][a] for it in data.items]) for a in AGENTS},
+    })
+    return policy
 
 
 def tiny_config(**changes) -> TrainConfig:
-    base = dict(steps=8, batch_size=5, warmup_steps=2, log_every=1, checkpoint_every=3, progress=False, ema=False, lr=1e-2)
+    base = dict(steps=8, batch_size=5, warmup_steps=2, log_every=1, checkpoint_every=3, progress=False, ema=True, lr=1e-2)
     return TrainConfig(**{**base, **changes})
 
 
 def train(run_dir: Path, config: TrainConfig, resume: bool = False, stop_at: int | None = None) -> list[float]:
     torch.manual_seed(123)  # the model's initial weights; a resumed run overwrites them
-    return Trainer(config, TinyPolicy(), SyntheticSequences(), run_dir).fit(resume=resume, stop_at=stop_at)
+    return Trainer(config, tiny_policy(), SyntheticSequences(), run_dir).fit(resume=resume, stop_at=stop_at)
 
 
 # ---------------------------------------------------------------- resume
@@ -83,8 +83,11 @@ def test_resumed_run_gives_bit_identical_losses(tmp_path):
     assert [r["loss"] for r in rows_split] == [r["loss"] for r in rows_full]
     a, _ = load_checkpoint(latest_checkpoint(tmp_path / "full"))
     b, _ = load_checkpoint(latest_checkpoint(tmp_path / "split"))
-    for name, tensor in a["model"].items():
-        assert torch.equal(tensor, b["model"][name]), name
+    for group in ("model", "ema", "optimizer"):
+        assert a[group].keys() == b[group].keys()
+        for name, tensor in a[group].items():
+            assert torch.equal(tensor, b[group][name]), (group, name)
+    assert any(not torch.equal(a["ema"]["model." + k], v) for k, v in a["model"].items() if v.is_floating_point())
 
 
 def test_resume_from_a_mid_interval_stop_replays_from_the_last_checkpoint(tmp_path):
@@ -114,9 +117,9 @@ def test_resume_with_a_different_config_is_an_error(tmp_path):
 
 
 def test_loss_goes_down_and_lr_follows_warmup(tmp_path):
-    config = tiny_config(steps=60, warmup_steps=5, checkpoint_every=60, lr=3e-2)
+    config = tiny_config(steps=30, warmup_steps=5, checkpoint_every=30, lr=3e-2)
     losses = train(tmp_path, config)
-    assert sum(losses[-10:]) < sum(losses[:10])
+    assert sum(losses[-8:]) < sum(losses[:8])
     lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.csv")]
     assert lrs[0] == 0.0 and lrs[5] == pytest.approx(3e-2) and lrs[-1] < 1e-3
     saved = json.loads((tmp_path / "config.json").read_text())
@@ -125,7 +128,7 @@ def test_loss_goes_down_and_lr_follows_warmup(tmp_path):
 
 def test_gradient_clipping_bounds_the_update(tmp_path):
     config = tiny_config(steps=1, warmup_steps=0, grad_clip=1e-3)
-    trainer = Trainer(config, TinyPolicy(), SyntheticSequences(), tmp_path)
+    trainer = Trainer(config, tiny_policy(), SyntheticSequences(), tmp_path)
     trainer.fit()
     assert read_metrics(tmp_path / "metrics.csv")[0]["grad_norm"] > 1e-3  # the norm before clipping
     for p in trainer.policy.parameters():
@@ -227,7 +230,7 @@ def test_config_from_yaml_toml_and_overrides(tmp_path):
         (["steps=three"], TypeError, "steps: expected an int"),
         (["lr=fast"], TypeError, "lr: expected a float"),
         (["ema=maybe"], TypeError, "ema: expected a bool"),
-        (["method=magic"], ValueError, "method: must be one of"),
+        (["method=magic"], ValueError, "method must be one of"),
         (["betas=0.9"], TypeError, "betas: expected 2"),
         (["steps=0"], ValueError, "steps must be >= 1"),
         (["steps"], ValueError, "key=value"),
@@ -266,3 +269,47 @@ def test_policy_section_is_checked_against_the_policy_config():
         load_config(None, ["policy.horizn=8"], policy_config_cls=FakePolicyConfig)
     with pytest.raises(TypeError, match="horizon: expected an int"):
         load_config(None, ["policy.horizon=long"], policy_config_cls=FakePolicyConfig)
+
+
+# ---------------------------------------------------------------- policy <-> run
+
+
+class SyntheticDataset(SyntheticSequences):
+    """Adds the data layer's ``meta()`` and ``normalizer_data()`` to the synthetic items."""
+
+    def meta(self):
+        return {"task": "synthetic", "options": {}, "agents": list(AGENTS),
+                "obs_shapes": {a: {"ego/eef": [EGO], "con/state": [CON]} for a in AGENTS},
+                "action_dims": {a: ACT for a in AGENTS}}
+
+    def normalizer_data(self):
+        return {
+            "obs": {a: {k: torch.cat([it["obs"][a][k] for it in self.items]) for k in ("ego/eef", "con/state")} for a in AGENTS},
+            "action": {a: torch.cat([it["action"][a] for it in self.items]) for a in AGENTS},
+        }
+
+
+def test_built_policy_round_trips_through_a_checkpoint(tmp_path):
+    from sheafpolicy.train.build import build_policy, load_policy
+
+    dataset = SyntheticDataset()
+    policy_overrides = dict(horizon=HORIZON, n_action_steps=2, ego_dim=4, con_dim=4, encoder_hidden=(8,),
+                            down_dims=(8, 16), diffusion_step_embed_dim=8, num_inference_steps=2)
+    config = tiny_config(steps=3, method="latenttom_sl", policy=policy_overrides)
+    policy = build_policy(config, dataset.meta())
+    policy.fit_normalizer(dataset.normalizer_data())
+    assert policy.cfg.edges == [[0, 1]] and policy.cfg.method == "latenttom_sl"
+    trainer = Trainer(config, policy, dataset, tmp_path, extra_state={"policy_config": policy.cfg.to_dict()})
+    trainer.fit()
+    obs = {a: {k: v[None] for k, v in dataset[0]["obs"][a].items()} for a in AGENTS}
+    for use_ema, reference in ((True, trainer.ema.model), (False, trainer.policy)):
+        loaded, state = load_policy(tmp_path, use_ema=use_ema)
+        assert state["step"] == 3
+        torch.manual_seed(0)
+        expected = reference.eval().predict_action(obs)
+        torch.manual_seed(0)
+        got = loaded.predict_action(obs)
+        for a in AGENTS:
+            assert torch.equal(got[a], expected[a])
+    with pytest.raises(ValueError, match="policy.agents is set by the dataset"):
+        build_policy(config.replace(policy={"agents": ["x"]}), dataset.meta())

@@ -102,7 +102,7 @@ def arm_xml(
             <geom type="capsule" fromto="0 0 0 {geom.forearm:.4f} 0 0" size="{r * 0.85:.4f}" {g}/>
             <body name="{p}/l4" pos="{geom.forearm:.4f} 0 0" gravcomp="1">
               <joint name="{p}/j3" type="hinge" axis="0 1 0" damping="1" armature="0.02"/>
-              <geom type="capsule" fromto="0 0 0 {geom.tool:.4f} 0 0" size="{tr:.4f}" {g}/>
+              <geom type="capsule" fromto="0 0 0 {geom.tool:.4f} 0 0" size="{tr:.4f}" {g} friction="0.9 0.005 0.0001" priority="1"/>
               <site name="{p}/tip" pos="{geom.tool:.4f} 0 0" size="0.006"/>
               <camera name="{p}/wrist" pos="{wrist_camera[0]}" xyaxes="{wrist_camera[1]}" fovy="75"/>
               {attachment}

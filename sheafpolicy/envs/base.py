@@ -157,6 +157,14 @@ class MultiArmEnv(ParallelEnv):
         a[0], a[1] = c * a[0] - s * a[1], s * a[0] + c * a[1]
         return a
 
+    def action_from_world(self, arm: int, action_world: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`action_to_world` (what an expert computing in the world frame emits)."""
+        yaw = self.frame(arm)[2]
+        a = np.asarray(action_world, dtype=float).copy()
+        c, s = np.cos(yaw), np.sin(yaw)
+        a[0], a[1] = c * a[0] + s * a[1], -s * a[0] + c * a[1]
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
     # -- spaces ----------------------------------------------------------------------------
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> gymnasium.spaces.Dict:
@@ -201,6 +209,8 @@ class MultiArmEnv(ParallelEnv):
         missing = set(self.agents) - set(actions)
         if missing:
             raise ValueError(f"missing actions for {sorted(missing)}")
+        m, d = self.scene.model, self.scene.data
+        ctrl_start = d.ctrl.copy()
         for agent in self.agents:
             a = np.asarray(actions[agent], dtype=float)
             if a.shape != (self.action_dim,):
@@ -209,10 +219,12 @@ class MultiArmEnv(ParallelEnv):
                 raise ValueError(f"action of {agent} is not finite: {a}")
             i = self._index(agent)
             self.apply_action(i, self.action_to_world(i, a))
-        m, d = self.scene.model, self.scene.data
-        for _ in range(self.n_substeps):
+        # Servo targets move linearly over the control period (no stop-and-go kicks).
+        ctrl_end = d.ctrl.copy()
+        for k in range(self.n_substeps):
+            d.ctrl[:] = ctrl_start + (k + 1) / self.n_substeps * (ctrl_end - ctrl_start)
             mujoco.mj_step(m, d)
-            if d.ncon and self.scene.arm_contacts():
+            if self.scene.any_arm_contact():
                 self.arm_collision = True
         self.t += 1
         self.update_metrics()

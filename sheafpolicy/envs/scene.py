@@ -161,6 +161,15 @@ class Scene:
                 pairs.add((min(a, b), max(a, b)))
         return sorted(pairs)
 
+    def any_arm_contact(self) -> bool:
+        """Vectorised ``bool(arm_contacts())`` for the per-substep check."""
+        n = self.data.ncon
+        if n == 0:
+            return False
+        a = self.geom_arm[self.data.contact.geom1[:n]]
+        b = self.geom_arm[self.data.contact.geom2[:n]]
+        return bool(np.any((a >= 0) & (b >= 0) & (a != b)))
+
     def contacts_between(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
         """Whether any geom of ``geoms_a`` touches any geom of ``geoms_b`` now."""
         ga = np.isin(self.data.contact.geom1[: self.data.ncon], geoms_a)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from diffusers import DDIMScheduler, DDPMScheduler
 
-__all__ = ["make_noise_scheduler", "SCHEDULER_KINDS"]
+__all__ = ["make_noise_scheduler", "sample_with_scheduler", "SCHEDULER_KINDS"]
 
 SCHEDULER_KINDS = ("ddpm", "ddim")
 
@@ -36,3 +36,12 @@ def make_noise_scheduler(
     if kind == "ddim":
         return DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **common)
     raise ValueError(f"unknown scheduler kind {kind!r}; expected one of {SCHEDULER_KINDS}")
+
+
+def sample_with_scheduler(scheduler, denoise, x, num_inference_steps: int, generator=None):
+    """Reverse diffusion from noise ``x``: for each ``k`` of ``set_timesteps(num_inference_steps)``,
+    ``x <- scheduler.step(denoise(x, k), k, x).prev_sample``; ``denoise(x, k)`` predicts the noise."""
+    scheduler.set_timesteps(num_inference_steps)
+    for k in scheduler.timesteps:
+        x = scheduler.step(denoise(x, k), k, x, generator=generator).prev_sample
+    return x

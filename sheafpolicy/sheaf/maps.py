@@ -53,6 +53,8 @@ class RestrictionMaps(nn.Module):
     def __init__(self, layout: StalkLayout, edges: Tensor):
         super().__init__()
         self.register_buffer("mask", _side_masks(layout, edges), persistent=False)
+        #: carries the dtype / device of maps that have no tensors of their own (identity)
+        self.register_buffer("anchor", torch.zeros(()), persistent=False)
         self.edge_dim, self.node_dim = layout.max_edge_dim, layout.max_node_dim
 
 
@@ -140,6 +142,7 @@ class FixedMaps(RestrictionMaps):
         if len(maps) != 2:
             raise ValueError("CellularSheaf: fixed maps must be a pair (F_u, F_v)")
         sides = [self._padded(layout, edges, side, maps[side]) for side in (0, 1)]
+        self.anchor = self.anchor.to(sides[0])
         if any(s.requires_grad for s in sides):
             self.maps = sides  # computed maps (e.g. from a SheafLearner): keep the autograd graph
         else:

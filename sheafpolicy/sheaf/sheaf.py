@@ -128,7 +128,8 @@ class CellularSheaf(nn.Module):
         maps = self.maps()
         if maps is not None:
             return maps
-        eye = torch.eye(self.layout.max_edge_dim, self.layout.max_node_dim, device=self.edges.device)
+        anchor = self.maps.anchor
+        eye = torch.eye(self.layout.max_edge_dim, self.layout.max_node_dim, dtype=anchor.dtype, device=anchor.device)
         return eye.expand(self.num_edges, -1, -1), eye.expand(self.num_edges, -1, -1)
 
     def _padded(self, x: Tensor) -> Tensor:
@@ -174,9 +175,7 @@ class CellularSheaf(nn.Module):
         return matrices.laplacian_matrix(self.layout, self.edges, self.maps(), self._dtype_anchor(), normalized)
 
     def _dtype_anchor(self) -> Tensor:
-        params = list(self.maps.parameters()) + list(self.maps.buffers())
-        floats = [p for p in params if p.is_floating_point()]
-        return floats[0] if floats else torch.zeros((), device=self.edges.device)
+        return self.maps.anchor
 
     # --------------------------------------------------------------- spectrum
     @torch.no_grad()
@@ -316,6 +315,8 @@ class CellularSheaf(nn.Module):
 
 def directed_edge_ids(edge_index: Tensor, edges: Tensor, num_nodes: int, reverse: bool) -> Tensor:
     """Position in ``edge_index`` of each canonical edge ``(u, v)`` (or of ``(v, u)`` with ``reverse``)."""
+    if edges.shape[1] == 0:
+        return torch.zeros(0, dtype=torch.long)
     keys = edge_index[0] * num_nodes + edge_index[1]
     order = torch.argsort(keys)
     wanted = edges[1] * num_nodes + edges[0] if reverse else edges[0] * num_nodes + edges[1]

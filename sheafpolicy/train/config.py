@@ -23,6 +23,8 @@ from typing import Any, Literal
 
 import yaml
 
+from sheafpolicy.policy.config import METHODS
+
 __all__ = [
     "TrainConfig",
     "check_mapping",
@@ -31,7 +33,6 @@ __all__ = [
     "save_config",
 ]
 
-METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,7 +40,7 @@ class TrainConfig:
     """Everything a training run needs besides the dataset's contents; saved as ``config.json``."""
 
     task: str = "pusht2"
-    method: Literal["cdp", "nddp", "ncddp", "latenttom", "latenttom_sl"] = "latenttom"
+    method: str = "latenttom"
     data: str = ""
     seed: int = 0
     steps: int = 2000
@@ -61,9 +62,14 @@ class TrainConfig:
     num_workers: int = 0
     torch_threads: int = 1
     progress: bool = True
+    # The policy network: a PolicyConfig preset ("small" trains on a 2-core CPU, "paper" is the
+    # authors' size) and overrides of its fields (checked against PolicyConfig).
+    policy_preset: str = "small"
     policy: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"config: method must be one of {', '.join(METHODS)}; got {self.method!r}")
         for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be >= 1, got {getattr(self, name)}")

@@ -4,7 +4,7 @@ One optimizer step ``s`` (0-based) does::
 
     batch  = dataset[sampler.batch(s)]              # StepBatchSampler: a function of (seed, s)
     loss   = policy.compute_loss(batch)["loss"]
-    loss.backward(); clip_grad_norm_(grad_clip); AdamW.step(); lr_scheduler.step(); ema.step(policy)
+    loss.backward(); clip_grad_norm_(grad_clip); AdamW.step(); lr_scheduler.step(); ema.update(policy)
 
 Checkpoints (every ``checkpoint_every`` steps and at the end) hold the model, EMA and
 optimizer tensors (safetensors) and the step, config, scheduler state and RNG states (JSON),
@@ -29,6 +29,7 @@ from torch import nn
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
+from sheafpolicy.nn.ema import EMA
 from sheafpolicy.train.checkpoint import (
     checkpoint_dir,
     latest_checkpoint,
@@ -59,11 +60,6 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def _make_ema(policy: nn.Module, config: TrainConfig):
-    from sheafpolicy.nn.ema import EMAModel  # the nn layer's EMA (power / max-decay warm-up)
-
-    return EMAModel(policy, power=config.ema_power, max_value=config.ema_max_decay)
-
 
 class Trainer:
     """Trains ``policy`` on ``dataset`` into ``run_dir`` (``config.json``, ``metrics.csv``, ``checkpoints/``).
@@ -93,7 +89,7 @@ class Trainer:
             policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
         )
         self.lr_scheduler = get_cosine_schedule_with_warmup(self.optimizer, config.warmup_steps, config.steps)
-        self.ema = _make_ema(policy, config) if config.ema else None
+        self.ema = EMA(policy, power=config.ema_power, max_value=config.ema_max_decay) if config.ema else None
         self.step = 0
 
     # ------------------------------------------------------------------ checkpoints
@@ -111,16 +107,11 @@ class Trainer:
             **self.extra_state,
         }
         if self.ema is not None:
-            ema_tensors, ema_json = self._ema_payload()
-            tensors["ema"] = ema_tensors
-            state["ema"] = ema_json
+            tensors["ema"] = self.ema.state_dict()
         path = save_checkpoint(checkpoint_dir(self.run_dir, self.step), tensors, state)
         for _, old in list_checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
             shutil.rmtree(old, ignore_errors=True)
         return path
-
-    def _ema_payload(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-        return self.ema.averaged_model.state_dict(), {"optimization_step": int(self.ema.optimization_step)}
 
     def load(self, path: str | Path | None = None) -> Path:
         """Restore everything from a checkpoint (default: the run's newest)."""
@@ -138,8 +129,7 @@ class Trainer:
         if self.ema is not None:
             if "ema" not in tensors:
                 raise ValueError(f"cannot resume {path}: it has no EMA weights but the config asks for EMA")
-            self.ema.averaged_model.load_state_dict(tensors["ema"], strict=True)
-            self.ema.optimization_step = state["ema"]["optimization_step"]
+            self.ema.load_state_dict(tensors["ema"], strict=True)
         restore_rng_state(state["rng"])
         self.step = int(state["step"])
         return path
@@ -151,7 +141,12 @@ class Trainer:
             len(self.dataset), self.config.batch_size, self.config.seed, self.config.steps, start_step=self.step
         )
         kwargs = {} if self.collate_fn is None else {"collate_fn": self.collate_fn}
-        return DataLoader(self.dataset, batch_sampler=sampler, num_workers=self.config.num_workers, **kwargs)
+        # Its own generator: a DataLoader otherwise draws its workers' base seed from the global
+        # RNG, which would shift the training noise of a resumed run.
+        generator = torch.Generator().manual_seed(self.config.seed * 1_000_003 + self.step)
+        return DataLoader(
+            self.dataset, batch_sampler=sampler, num_workers=self.config.num_workers, generator=generator, **kwargs
+        )
 
     def fit(self, resume: bool = False, stop_at: int | None = None) -> list[float]:
         """Train to ``config.steps`` (or stop after step ``stop_at``); returns the losses of the steps run.
@@ -207,7 +202,7 @@ class Trainer:
         self.optimizer.step()
         self.lr_scheduler.step()
         if self.ema is not None:
-            self.ema.step(self.policy)
+            self.ema.update(self.policy)
         self.step += 1
         values["lr"] = lr
         return values

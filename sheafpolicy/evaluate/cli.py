@@ -1,0 +1,94 @@
+"""``sheafpolicy eval``: seeded rollouts of a trained run, with optional faults and videos.
+
+    sheafpolicy eval --ckpt runs/lt --episodes 50 [--faults "arm0=freeze:20:15;arm1=drop:0.5"] [--video]
+
+Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summary.json`` and,
+with ``--video``, MP4s to ``RUN_DIR/eval/<faults or nominal>/`` (or ``--out``), and prints a
+summary table. Fault grammar: see ``sheafpolicy.evaluate.faults``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Any
+
+from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.report import format_table, summarize, write_csv
+from sheafpolicy.train.checkpoint import CheckpointError, atomic_write_text
+
+__all__ = ["main", "summary_table"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sheafpolicy eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ckpt", required=True, help="a run directory (its newest checkpoint) or a checkpoint directory")
+    parser.add_argument("--episodes", type=int, default=20, help="number of episodes (default 20)")
+    parser.add_argument("--faults", default=None, help="fault spec, e.g. 'arm0=freeze:20:15;arm1=noise:0.1,drop:0.5'")
+    parser.add_argument("--video", action="store_true", help="save MP4s of the first --videos episodes")
+    parser.add_argument("--videos", type=int, default=1, help="how many episodes to film with --video (default 1)")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help=f"seed of episode 0 (default {EVAL_SEED})")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/eval/<faults>)")
+    parser.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
+    return parser
+
+
+def summary_table(results: dict[str, dict[str, Any]]) -> str:
+    """Side-by-side table of summaries ``{name: summarize(rows)}``."""
+    header = ["", *results]
+
+    def cell(summary, metric, percent=False):
+        if f"{metric}_mean" not in summary:
+            return "-"
+        mean, std = summary[f"{metric}_mean"], summary[f"{metric}_std"]
+        return f"{100 * mean:.0f}%" if percent else f"{mean:.3f} +- {std:.3f}"
+
+    rows = [
+        ["episodes", *(s["episodes"] for s in results.values())],
+        ["success rate", *(cell(s, "success", percent=True) for s in results.values())],
+        ["final position error (m)", *(cell(s, "pos_err") for s in results.values())],
+        ["final yaw error (rad)", *(cell(s, "yaw_err") for s in results.values())],
+        ["max yaw error (rad)", *(cell(s, "max_yaw_err") for s in results.values())],
+        ["goal coverage", *(cell(s, "coverage") for s in results.values())],
+        ["arm-arm collisions", *(cell(s, "arm_collision", percent=True) for s in results.values())],
+        ["episode length (steps)", *(cell(s, "steps") for s in results.values())],
+        ["outcomes", *(", ".join(f"{k} {v}" for k, v in s["outcomes"].items()) for s in results.values())],
+    ]
+    return format_table(header, [r for r in rows if any(c != "-" for c in r[1:])])
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "nominal"
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+        out = Path(args.out) if args.out else Path(args.ckpt) / "eval" / _slug(args.faults or "nominal")
+        rows = evaluate_checkpoint(
+            args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
+            video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
+        )
+    except (ValueError, TypeError, FileNotFoundError, CheckpointError) as exc:
+        print(f"sheafpolicy eval: error: {exc}", file=sys.stderr)
+        return 2
+    summary = summarize(rows)
+    write_csv(rows, out / "episodes.csv")
+    atomic_write_text(out / "summary.json", json.dumps({"faults": args.faults or "none", **summary}, indent=2) + "\n")
+    print(summary_table({Path(args.ckpt).name: summary}))
+    print(f"per-episode results: {out / 'episodes.csv'}")
+    print(f"summary:             {out / 'summary.json'}")
+    if args.video:
+        print(f"videos:              {out / 'videos'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,175 @@
+"""``sheafpolicy demo`` (``make demo``): the whole pipeline on two-arm Push-T in a few minutes on a CPU.
+
+1. collect expert demonstrations of ``pusht2`` (state observations) into a zarr dataset;
+2. train LatentToM and the NDDP baseline on it, same network size, data, steps and seed
+   (the two trainings run side by side, one process and one core each);
+3. evaluate both on the same unseen start states;
+4. print a side-by-side table, save a figure (training curves + success) and a rollout video.
+
+Everything lands in ``--out`` (default ``runs/demo``). ``--quick`` shrinks every budget (for tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from sheafpolicy.evaluate.cli import summary_table
+from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
+from sheafpolicy.evaluate.plots import plot_demo
+from sheafpolicy.evaluate.report import summarize, write_csv
+from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.metrics import read_metrics
+
+__all__ = ["DemoBudget", "main", "run_demo"]
+
+METHODS = ("nddp", "latenttom")
+DESCRIPTIONS = {
+    "nddp": "baseline: each arm has its own diffusion policy; no shared latent, no consensus loss",
+    "latenttom": "each arm splits its view into ego + consensus embeddings; a sheaf consistency loss aligns the "
+    "arms' consensus embeddings and each arm predicts its partner's ego embedding (theory of mind)",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoBudget:
+    """Sizes of the demo; the defaults finish in about 6 minutes on 2 CPU cores."""
+
+    collect_episodes: int = 40
+    train_steps: int = 600
+    batch_size: int = 64
+    eval_episodes: int = 12
+    seed: int = 0
+
+    @classmethod
+    def quick(cls) -> "DemoBudget":
+        return cls(collect_episodes=4, train_steps=4, batch_size=8, eval_episodes=2)
+
+
+def _train_config(method: str, data: Path, budget: DemoBudget) -> TrainConfig:
+    return TrainConfig(
+        task="pusht2", method=method, data=str(data), seed=budget.seed, steps=budget.train_steps,
+        batch_size=budget.batch_size, lr=1e-3, warmup_steps=min(50, budget.train_steps // 10),
+        log_every=max(1, min(10, budget.train_steps // 10)), checkpoint_every=budget.train_steps,
+        keep_checkpoints=1, progress=False,
+    )
+
+
+def _train_child(config_dict: dict, out: str) -> None:
+    from sheafpolicy.train.cli import train_run
+
+    train_run(TrainConfig.from_dict(config_dict), out)
+
+
+def _train_side_by_side(configs: dict[str, TrainConfig], out: Path) -> None:
+    """One spawned process per method; a single progress bar fed from their metrics CSVs."""
+    context = multiprocessing.get_context("spawn")
+    procs = {m: context.Process(target=_train_child, args=(c.to_dict(), str(out / m))) for m, c in configs.items()}
+    total = sum(c.steps for c in configs.values())
+    for p in procs.values():
+        p.start()
+    with tqdm(total=total, desc="train " + " + ".join(configs), unit="step") as bar:
+        while any(p.is_alive() for p in procs.values()):
+            time.sleep(2.0)
+            done = sum(int(max((r["step"] for r in read_metrics(out / m / "metrics.csv")), default=0)) for m in configs)
+            bar.update(done - bar.n)
+        bar.update(total - bar.n)
+    failed = [m for m, p in procs.items() if p.exitcode != 0]
+    if failed:
+        raise RuntimeError(f"training {', '.join(failed)} failed (see the traceback above)")
+
+
+def _collect(path: Path, episodes: int, seed: int) -> None:
+    from sheafpolicy.data.collect import collect
+
+    collect("pusht2", path, episodes=episodes, seed=seed, obs_mode="state")
+
+
+def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
+    """Run the four phases; returns ``{method: summary}``."""
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    started = time.perf_counter()
+    data = out / "pusht2_state.zarr"
+    print(f"[1/4] collecting {budget.collect_episodes} expert episodes of pusht2 -> {data}")
+    if not data.exists():
+        _collect(data, budget.collect_episodes, budget.seed)
+    timings["collect"] = time.perf_counter() - started
+
+    configs = {m: _train_config(m, data, budget) for m in METHODS}
+    print(f"[2/4] training {' and '.join(METHODS)}: {budget.train_steps} steps, batch {budget.batch_size}, same seed")
+    t = time.perf_counter()
+    _train_side_by_side(configs, out)
+    timings["train"] = time.perf_counter() - t
+
+    print(f"[3/4] evaluating both on the same {budget.eval_episodes} unseen start states")
+    t = time.perf_counter()
+    summaries, rows_by_method = {}, {}
+    for method in METHODS:
+        video_dir = out / method / "eval" / "videos" if method == "latenttom" else None
+        rows = evaluate_checkpoint(out / method, budget.eval_episodes, workers=workers, video_dir=video_dir)
+        write_csv(rows, out / method / "eval" / "episodes.csv")
+        rows_by_method[method], summaries[method] = rows, summarize(rows)
+    timings["evaluate"] = time.perf_counter() - t
+
+    print("[4/4] writing the figure")
+    figure = plot_demo(
+        {m: out / m / "metrics.csv" for m in METHODS},
+        {m: (summaries[m].get("success_mean", 0.0), summaries[m]["episodes"]) for m in METHODS},
+        out / "demo.png",
+    )
+    timings["total"] = time.perf_counter() - started
+    atomic_write_text(out / "summary.json", json.dumps({"budget": dataclasses.asdict(budget), "timings_s": timings, "results": summaries}, indent=2) + "\n")
+    video = next(iter(sorted((out / "latenttom" / "eval" / "videos").glob("*.mp4"))), None)
+    _print_report(out, budget, summaries, timings, figure, video)
+    return summaries
+
+
+def _print_report(out, budget, summaries, timings, figure, video) -> None:
+    print()
+    print("Two-arm Push-T: two arms push a T-shaped block onto a goal pose while keeping its initial orientation.")
+    print("An episode succeeds when the block ends within 1.5 cm and 5 degrees of the goal, never turned more")
+    print("than 15 degrees on the way, and the arms never collided.")
+    print()
+    for m in METHODS:
+        print(f"  {m:<10} {DESCRIPTIONS[m]}")
+    print()
+    print(summary_table(summaries))
+    print()
+    print(f"Budget: {budget.collect_episodes} demonstrations, {budget.train_steps} training steps per method, "
+          f"{budget.eval_episodes} evaluation episodes; {timings['total'] / 60:.1f} minutes in all "
+          f"(collect {timings['collect']:.0f} s, train {timings['train']:.0f} s, evaluate {timings['evaluate']:.0f} s).")
+    print("A demo-sized budget: expect low and noisy success rates. The full protocol (every method, 3 seeds,")
+    print("50 episodes each) is `sheafpolicy reproduce --task pusht2`; see docs/results.md.")
+    print()
+    print(f"figure (training curves + success): {figure}")
+    if video is not None:
+        print(f"rollout video (latenttom):          {video}")
+    for m in METHODS:
+        print(f"{m + ' run':<36}{out / m}  (config.json, metrics.csv, checkpoints/, eval/episodes.csv)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="sheafpolicy demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
+    parser.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test, not a result)")
+    parser.add_argument("--workers", type=int, default=2, help="evaluation worker processes (default 2)")
+    args = parser.parse_args(sys.argv[1:] if argv is None else argv)
+    out = Path(args.out)
+    if (out / "nddp" / "checkpoints").exists() or (out / "latenttom" / "checkpoints").exists():
+        print(f"sheafpolicy demo: error: {out} already holds a demo run; remove it or pass --out NEW_DIR", file=sys.stderr)
+        return 2
+    run_demo(out, DemoBudget.quick() if args.quick else DemoBudget(), workers=args.workers)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

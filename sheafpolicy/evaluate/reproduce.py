@@ -1,0 +1,196 @@
+"""``sheafpolicy reproduce --task T``: the paper's protocol in simulation, resumable per (method, seed).
+
+For every method (CDP, NDDP, NCDDP, LatentToM, LatentToM+SL) and seed: train on the same expert
+dataset with the same config (same backbone, data, steps), then evaluate on the same episode
+seeds. ``pusht2`` is evaluated twice: nominal friction and the out-of-distribution asymmetric
+friction (trained on nominal data, as in the paper). ``--robustness`` adds fault sweeps
+(freeze length, observation delay, message drop, consensus noise) for CDP, NDDP, LatentToM and
+LatentToM+SL. Layout of ``--out``::
+
+    dataset.zarr                     the expert data (collected once)
+    <method>/seed_<k>/               a run directory (train CLI layout)
+    <method>/seed_<k>/eval/<name>/   episodes.csv + summary.json per evaluation
+    results.json, results.md         the table (mean +- std over seeds) and the commands
+
+A finished training (checkpoint at the last step) or evaluation (its summary.json) is skipped
+on a rerun; an interrupted training resumes from its newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
+from sheafpolicy.evaluate.plots import plot_success_vs_severity
+from sheafpolicy.evaluate.report import format_table, summarize, write_csv
+from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
+from sheafpolicy.train.config import load_config
+
+__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
+
+ALL_METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
+ROBUSTNESS_METHODS = ("cdp", "nddp", "latenttom", "latenttom_sl")
+#: fault sweeps on arm0: (name, x label, [(severity, spec)])
+SWEEPS = {
+    "freeze": ("freeze length (control steps, from step 20)", [(n, f"arm0=freeze:20:{n}") for n in (10, 20, 40)]),
+    "delay": ("observation delay of arm0 (control steps)", [(k, f"arm0=delay:{k}") for k in (1, 2, 4)]),
+    "drop": ("message drop probability at arm0", [(p, f"arm0=drop:{p}") for p in (0.25, 0.5, 1.0)]),
+    "noise": ("consensus-observation noise std at arm0", [(s, f"arm0=noise:{s}") for s in (0.02, 0.05, 0.1)]),
+}
+#: extra evaluation conditions per task: name -> env option overrides.
+CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
+
+
+def _train(run_dir: Path, config) -> float:
+    """Train (or resume, or skip) one run; returns the seconds spent now."""
+    from sheafpolicy.train.cli import train_run
+
+    done = [s for s, _ in list_checkpoints(run_dir)]
+    if done and done[-1] >= config.steps:
+        return 0.0
+    return train_run(config, run_dir, resume=bool(done))["seconds"]
+
+
+def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
+              env_overrides: dict | None = None) -> dict[str, Any]:
+    out = run_dir / "eval" / name
+    if (out / "summary.json").is_file():
+        return json.loads((out / "summary.json").read_text())
+    rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides)
+    summary = {"faults": faults or "none", "env": env_overrides or {}, **summarize(rows)}
+    write_csv(rows, out / "episodes.csv")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _mean_std(values: list[float]) -> str:
+    if not values:
+        return "-"
+    mean = sum(values) / len(values)
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / max(1, len(values) - 1))
+    return f"{mean:.3f} +- {std:.3f}"
+
+
+def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str:
+    metrics = [("success", "success"), ("pos_err", "pos. err (m)"), ("yaw_err", "final yaw err"),
+               ("max_yaw_err", "max yaw err"), ("coverage", "coverage")]
+    header = ["method", "seeds", *(label for _, label in metrics), "outcomes (all seeds)", "train time (s)"]
+    rows = []
+    for method, seeds in results.items():
+        summaries = [s["eval"][condition] for s in seeds.values() if condition in s["eval"]]
+        if not summaries:
+            continue
+        outcomes: dict[str, int] = {}
+        for s in summaries:
+            for k, v in s["outcomes"].items():
+                outcomes[k] = outcomes.get(k, 0) + v
+        cells = [_mean_std([s[f"{m}_mean"] for s in summaries if f"{m}_mean" in s]) for m, _ in metrics]
+        train_s = _mean_std([s["train_seconds"] for s in seeds.values() if s.get("train_seconds")])
+        rows.append([method, len(summaries), *cells, ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())), train_s])
+    return format_table(header, rows)
+
+
+def reproduce(args: argparse.Namespace) -> dict[str, Any]:
+    from sheafpolicy.data.collect import collect
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = out / "dataset.zarr"
+    if not data.exists():
+        print(f"collecting {args.collect_episodes} expert episodes of {args.task} -> {data}")
+        collect(args.task, data, episodes=args.collect_episodes, seed=0, obs_mode=args.obs_mode)
+    conditions = CONDITIONS.get(args.task, {"nominal": {}})
+    results: dict[str, dict[int, dict[str, Any]]] = {}
+    for method in args.methods:
+        for seed in range(args.seeds):
+            run_dir = out / method / f"seed_{seed}"
+            overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
+            config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
+            print(f"== {method} seed {seed}: train ({config.steps} steps) -> {run_dir}")
+            seconds = _train(run_dir, config)
+            timing_file = run_dir / "train_seconds.json"
+            if seconds:
+                atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
+            entry = {"train_seconds": json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None, "eval": {}}
+            for name, env_overrides in conditions.items():
+                print(f"   evaluate {name}: {args.episodes} episodes")
+                entry["eval"][name] = _evaluate(run_dir, name, args.episodes, args.workers, env_overrides=env_overrides)
+            if args.robustness and method in ROBUSTNESS_METHODS:
+                for sweep, (_, points) in SWEEPS.items():
+                    for severity, spec in points:
+                        print(f"   evaluate {sweep} {severity}: {spec}")
+                        entry["eval"][f"{sweep}_{severity}"] = _evaluate(run_dir, f"{sweep}_{severity}", args.episodes, args.workers, faults=spec)
+            results.setdefault(method, {})[seed] = entry
+    _write_results(out, args, results, conditions)
+    return results
+
+
+def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict) -> None:
+    command = "sheafpolicy reproduce " + " ".join(args.argv)
+    lines = [f"# {args.task}: {args.seeds} seeds x {args.episodes} episodes, {args.steps} training steps, "
+             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations)", "", f"    {command}", ""]
+    for name in conditions:
+        lines += [f"## {name}", "", "```", _table(results, name), "```", ""]
+    if args.robustness:
+        for sweep, (xlabel, points) in SWEEPS.items():
+            curves = {}
+            for method, seeds in results.items():
+                if method not in ROBUSTNESS_METHODS:
+                    continue
+                nominal = [s["eval"]["nominal"]["success_mean"] for s in seeds.values()]
+                curve = [(0.0, sum(nominal) / len(nominal))]
+                for severity, _ in points:
+                    vals = [s["eval"][f"{sweep}_{severity}"]["success_mean"] for s in seeds.values()]
+                    curve.append((float(severity), sum(vals) / len(vals)))
+                curves[method] = curve
+            figure = plot_success_vs_severity(curves, xlabel, out / f"robustness_{sweep}.png", title=f"{args.task}: {sweep}")
+            lines += [f"## fault: {sweep} ({figure.name})", "", "```",
+                      format_table(["method", *(str(x) for x, _ in curves[next(iter(curves))])],
+                                   [[m, *(f"{100 * y:.0f}%" for _, y in c)] for m, c in curves.items()]),
+                      "```", ""]
+    atomic_write_text(out / "results.md", "\n".join(lines))
+    atomic_write_text(out / "results.json", json.dumps({"command": command, "results": results}, indent=1) + "\n")
+    print("\n".join(lines))
+    print(f"results: {out / 'results.md'}, {out / 'results.json'}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="sheafpolicy reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True, help="pusht2 or pour2")
+    parser.add_argument("--out", default=None, help="output directory (default runs/reproduce_<task>)")
+    parser.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=ALL_METHODS)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per seed and condition")
+    parser.add_argument("--collect-episodes", type=int, default=200)
+    parser.add_argument("--steps", type=int, default=20000, help="training steps per run")
+    parser.add_argument("--obs-mode", default="state", choices=("state", "rgb", "both"))
+    parser.add_argument("--config", default=None, help="a config file shared by every run")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--robustness", action="store_true", help="also run the fault sweeps")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
+    args = parser.parse_args(argv)
+    args.argv = argv
+    args.out = args.out or f"runs/reproduce_{args.task}"
+    for name in ("seeds", "episodes", "collect_episodes", "steps"):
+        if getattr(args, name) < 1:
+            print(f"sheafpolicy reproduce: error: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
+            return 2
+    started = time.perf_counter()
+    try:
+        reproduce(args)
+    except (ValueError, TypeError, FileNotFoundError) as exc:
+        print(f"sheafpolicy reproduce: error: {exc}", file=sys.stderr)
+        return 2
+    print(f"done in {(time.perf_counter() - started) / 3600:.2f} h")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""``PolicyConfig``: everything that defines a ``LatentToMPolicy``, JSON round-trippable.
+
+``PolicyConfig(...)`` has small defaults that train on a 2-core CPU; ``PolicyConfig.from_preset(
+"paper", ...)`` uses the sizes of the authors' code (Diffusion Policy's U-Net, full-width
+ResNet-18) for GPUs. Loss weights and SL parameters default to the values in NOTES.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from sheafpolicy.nn.normalizer import is_image_key
+from sheafpolicy.nn.schedulers import SCHEDULER_KINDS
+
+__all__ = ["PolicyConfig", "METHODS", "PRESETS"]
+
+#: ``cdp``: one centralized policy; ``nddp``: independent agents; ``ncddp``: consensus loss on the
+#: whole embedding; ``latenttom``: ego/con split + L_nc + L_tom + L_conf; ``latenttom_sl``: the
+#: same training, plus sheaf-Laplacian diffusion of the consensus embeddings at inference.
+METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
+MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
+TOM_PREDICTORS = ("per_edge", "shared")
+
+#: Named size presets; ``"small"`` equals the dataclass defaults.
+PRESETS: dict[str, dict[str, Any]] = {
+    "small": {},
+    "paper": dict(
+        ego_dim=128, con_dim=128, encoder_hidden=(512,), image_width=64, image_features=64, num_keypoints=32,
+        down_dims=(512, 1024, 2048), kernel_size=5, n_groups=8, diffusion_step_embed_dim=128,
+        tom_hidden=(256,), confidence_hidden=128,
+    ),
+}
+
+
+@dataclass
+class PolicyConfig:
+    """See the field comments; dims given as an int apply to every agent, a dict gives one per agent name."""
+
+    method: str
+    agents: list[str]
+    edges: list[list[int]]  # undirected pairs of agent indices
+    obs_shapes: dict[str, dict[str, tuple[int, ...]]]  # {agent: {"ego/..." | "con/...": shape}}; images (H, W, 3)
+    action_dims: dict[str, int]
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+    # embeddings and encoders
+    ego_dim: int | dict[str, int] = 32
+    con_dim: int | dict[str, int] = 32  # the sheaf's node stalks
+    edge_dim: int | None = None  # edge stalks; None -> min of the two node stalks
+    restriction_maps: str = "identity"
+    encoder_hidden: tuple[int, ...] = (128,)
+    image_width: int = 16  # ResNet-18 base width (64 is the standard network)
+    image_features: int = 32
+    num_keypoints: int = 16
+    crop_fraction: float = 0.875  # 84 of 96 pixels, as in Diffusion Policy
+    # diffusion head
+    down_dims: tuple[int, ...] = (32, 64, 128)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 64
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    sampler: str = "ddim"
+    clip_sample: bool = True
+    # auxiliary modules and losses
+    tom_predictor: str = "per_edge"  # one psi per direction (paper) or one shared psi conditioned on agent ids
+    tom_hidden: tuple[int, ...] = (64,)
+    confidence_hidden: int = 32
+    nc_weight: float = 1.0  # alpha
+    tom_weight: float = 0.5
+    conf_weight: float = 0.5
+    entropy_weight: float = 0.01  # lambda_ent
+    # sheaf-Laplacian consensus at inference (latenttom_sl)
+    sl_eta: float = 0.1
+    sl_steps: int = 3
+    sl_confidence_weighted: bool = False
+    # run the N agents' networks as one vmapped call (False: a Python loop, the reference)
+    batched_agents: bool = True
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        self.agents = [str(a) for a in self.agents]
+        if not self.agents or len(set(self.agents)) != len(self.agents):
+            raise ValueError(f"agents must be distinct names, got {self.agents}")
+        n = len(self.agents)
+        self.edges = [[int(u), int(v)] for u, v in self.edges]
+        for u, v in self.edges:
+            if not (0 <= u < n and 0 <= v < n) or u == v:
+                raise ValueError(f"edge {[u, v]} is not a pair of distinct agent indices in [0, {n})")
+        for what in ("obs_shapes", "action_dims"):
+            given = getattr(self, what)
+            if set(given) != set(self.agents):
+                raise ValueError(f"{what} must have one entry per agent {self.agents}, got {sorted(given)}")
+        self.obs_shapes = {a: {k: tuple(int(s) for s in shape) for k, shape in self.obs_shapes[a].items()} for a in self.agents}
+        for a, shapes in self.obs_shapes.items():
+            for k, shape in shapes.items():
+                if not (k.startswith("ego/") or k.startswith("con/")):
+                    raise ValueError(f"observation key {a}/{k} must start with 'ego/' or 'con/'")
+                if is_image_key(k) and (len(shape) != 3 or 3 not in (shape[0], shape[-1])):
+                    raise ValueError(f"image {a}/{k} must have shape (H, W, 3) or (3, H, W), got {shape}")
+                if not is_image_key(k) and len(shape) != 1:
+                    raise ValueError(f"low-dim observation {a}/{k} must have shape (D,), got {shape}")
+            if self.method not in ("cdp", "ncddp"):
+                for part in ("ego/", "con/"):
+                    if not any(k.startswith(part) for k in shapes):
+                        raise ValueError(f"method {self.method!r} needs a {part!r} observation for agent {a}")
+        self.action_dims = {a: int(self.action_dims[a]) for a in self.agents}
+        for what in ("ego_dim", "con_dim"):
+            value = getattr(self, what)
+            if isinstance(value, Mapping):
+                if set(value) != set(self.agents):
+                    raise ValueError(f"{what} as a dict needs one entry per agent {self.agents}")
+                setattr(self, what, {a: int(value[a]) for a in self.agents})
+        for what in ("encoder_hidden", "down_dims", "tom_hidden"):
+            setattr(self, what, tuple(int(d) for d in getattr(self, what)))
+        if self.restriction_maps not in MAP_KINDS:
+            raise ValueError(f"restriction_maps must be one of {MAP_KINDS}, got {self.restriction_maps!r}")
+        if self.tom_predictor not in TOM_PREDICTORS:
+            raise ValueError(f"tom_predictor must be one of {TOM_PREDICTORS}, got {self.tom_predictor!r}")
+        if self.sampler not in SCHEDULER_KINDS:
+            raise ValueError(f"sampler must be one of {SCHEDULER_KINDS}, got {self.sampler!r}")
+        if self.n_obs_steps < 1 or self.n_action_steps < 1:
+            raise ValueError("n_obs_steps and n_action_steps must be >= 1")
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError(
+                f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} exceeds horizon {self.horizon}"
+            )
+        if self.horizon % 2 ** (len(self.down_dims) - 1):
+            raise ValueError(f"horizon {self.horizon} must be divisible by 2^(len(down_dims)-1) = {2 ** (len(self.down_dims) - 1)}")
+        if not 0 < self.crop_fraction <= 1:
+            raise ValueError(f"crop_fraction must be in (0, 1], got {self.crop_fraction}")
+        if self.sl_steps < 0 or self.sl_eta <= 0:
+            raise ValueError(f"need sl_steps >= 0 and sl_eta > 0, got {self.sl_steps}, {self.sl_eta}")
+        if self.num_inference_steps < 1 or self.num_inference_steps > self.num_train_timesteps:
+            raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def num_agents(self) -> int:
+        return len(self.agents)
+
+    def dim_of(self, what: str, agent: str) -> int:
+        """``ego_dim`` or ``con_dim`` of ``agent``."""
+        value = getattr(self, what)
+        return value[agent] if isinstance(value, dict) else int(value)
+
+    # ----------------------------------------------------------- (de)serialise
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON types (tuples become lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "PolicyConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"PolicyConfig: unknown fields {unknown}")
+        return cls(**dict(data))
+
+    @classmethod
+    def from_preset(cls, name: str, **fields: Any) -> "PolicyConfig":
+        """``PRESETS[name]`` overridden by ``fields`` (which must include the task fields)."""
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+        return cls(**{**PRESETS[name], **fields})

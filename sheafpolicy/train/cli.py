@@ -1,0 +1,110 @@
+"""``sheafpolicy train``: train one method on a zarr dataset into a run directory.
+
+    sheafpolicy train --task pusht2 --method latenttom --data data/pusht2.zarr --out runs/lt \\
+        [--config cfg.yaml] [steps=2000 batch_size=32 policy.horizon=16 ...] [--resume]
+
+The run directory gets ``config.json`` (the full config), ``metrics.csv`` and
+``checkpoints/step_*/``. ``--resume`` continues from the newest checkpoint with the saved
+config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every`` and
+``keep_checkpoints`` may change). Bad input exits with status 2 and one line naming the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from sheafpolicy.train.checkpoint import CheckpointError
+from sheafpolicy.train.config import TrainConfig, load_config
+
+__all__ = ["main", "prepare_run", "train_run"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sheafpolicy train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", help="task name, e.g. pusht2 (must match the dataset)")
+    parser.add_argument("--method", help="cdp, nddp, ncddp, latenttom or latenttom_sl")
+    parser.add_argument("--data", help="the zarr dataset written by `sheafpolicy collect`")
+    parser.add_argument("--out", required=True, help="run directory")
+    parser.add_argument("--config", help="a YAML / TOML / JSON file of config values")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides, e.g. steps=500 policy.horizon=16")
+    return parser
+
+
+def prepare_run(args: argparse.Namespace) -> TrainConfig:
+    """The run's config from the flags, the config file and the overrides (or the saved one on --resume)."""
+    from sheafpolicy.policy import PolicyConfig
+
+    flags = {k: getattr(args, k) for k in ("task", "method", "data") if getattr(args, k) is not None}
+    if args.resume:
+        saved = Path(args.out) / "config.json"
+        if not saved.is_file():
+            raise FileNotFoundError(f"--resume: {saved} not found; is {args.out} a run directory?")
+        base = json.loads(saved.read_text())
+        for key, value in flags.items():
+            if base.get(key) != value:
+                raise ValueError(f"--resume: --{key} {value} differs from the run's {base.get(key)!r}")
+        if args.config:
+            raise ValueError("--resume uses the run's saved config; drop --config")
+        return load_config(None, args.overrides, base=base, policy_config_cls=PolicyConfig)
+    missing = [k for k in ("task", "method", "data") if k not in flags]
+    if missing:
+        raise ValueError(f"missing --{', --'.join(missing)}")
+    config = load_config(args.config, args.overrides, base=flags, policy_config_cls=PolicyConfig)
+    if config.task != args.task or config.method != args.method or config.data != args.data:
+        raise ValueError("--task/--method/--data conflict with the config file or overrides; give them once")
+    return config
+
+
+def train_run(config: TrainConfig, out: str | Path, resume: bool = False) -> dict[str, Any]:
+    """Load the dataset, build and fit the policy, train; returns a small summary."""
+    data = Path(config.data)
+    if not data.exists():
+        raise FileNotFoundError(f"dataset not found: {data} (write one with `sheafpolicy collect`)")
+    from sheafpolicy.data import SequenceDataset
+    from sheafpolicy.train.build import build_policy, policy_window
+    from sheafpolicy.train.trainer import Trainer, seed_everything
+
+    dataset = SequenceDataset(str(data), **policy_window(config))
+    meta = dataset.meta()
+    if meta.get("task") != config.task:
+        raise ValueError(f"the dataset {data} holds task {meta.get('task')!r}, not --task {config.task!r}")
+    seed_everything(config.seed)
+    policy = build_policy(config, meta)
+    policy.fit_normalizer(dataset.normalizer_data())
+    extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": _jsonable(meta)}
+    started = time.perf_counter()
+    losses = Trainer(config, policy, dataset, out, extra_state=extra).fit(resume=resume)
+    return {"steps_run": len(losses), "final_loss": losses[-1] if losses else None, "seconds": time.perf_counter() - started}
+
+
+def _jsonable(value: Any) -> Any:
+    """Meta values as plain JSON (tuples -> lists, numpy scalars/arrays -> Python)."""
+    return json.loads(json.dumps(value, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    try:
+        config = prepare_run(args)
+        summary = train_run(config, args.out, resume=args.resume)
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, CheckpointError) as exc:
+        print(f"sheafpolicy train: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    print(f"trained {config.method} on {config.task}: {summary['steps_run']} steps in {summary['seconds']:.0f} s"
+          + (f", final loss {summary['final_loss']:.4f}" if summary["final_loss"] is not None else ""))
+    print(f"  config:      {out / 'config.json'}")
+    print(f"  metrics:     {out / 'metrics.csv'}")
+    print(f"  checkpoints: {out / 'checkpoints'}")
+    print(f"  evaluate:    sheafpolicy eval --ckpt {out} --episodes 20")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,174 @@
+"""Fault specs, fault injection and seeded rollouts (stand-in policy, the real pusht2 env)."""
+
+from __future__ import annotations
+
+import os
+from types import SimpleNamespace
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+import torch
+
+from sheafpolicy.evaluate.faults import AgentFaults, FaultInjector, format_faults, parse_faults
+from sheafpolicy.evaluate.report import format_table, summarize
+from sheafpolicy.evaluate.rollout import run_episode
+
+AGENTS = ["arm0", "arm1"]
+
+
+# ---------------------------------------------------------------- spec parsing
+
+
+def test_fault_spec_parses_every_kind():
+    plan = parse_faults("arm0=freeze:5:10,noise:0.1; 1=delay:3,drop:0.25", AGENTS)
+    assert plan["arm0"] == AgentFaults(freeze_start=5, freeze_length=10, noise=0.1)
+    assert plan["arm1"] == AgentFaults(delay=3, drop=0.25)
+    assert [plan["arm0"].frozen(t) for t in (4, 5, 14, 15)] == [False, True, True, False]
+    assert parse_faults(format_faults(plan), AGENTS) == plan
+    assert parse_faults(None, AGENTS) == {a: AgentFaults() for a in AGENTS}
+    assert format_faults(parse_faults("", AGENTS)) == "none"
+    assert set(parse_faults("all=noise:0.2", AGENTS).values()) == {AgentFaults(noise=0.2)}
+
+
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ("arm0=melt:3", "unknown fault 'melt'"),
+        ("arm7=delay:1", "unknown agent 'arm7'"),
+        ("arm0=freeze:3", "freeze takes 2 argument"),
+        ("arm0=freeze:a:3", "START must be an integer"),
+        ("arm0=freeze:3:0", "LEN >= 1"),
+        ("arm0=delay:-1", "K must be >= 0"),
+        ("arm0=drop:1.5", r"P must lie in \[0, 1\]"),
+        ("arm0=noise:nan", "SIGMA must be a finite"),
+        ("arm0=delay:1,delay:2", "given twice"),
+        ("arm0=delay:1;arm0=drop:0.1", "given twice"),
+        ("delay:1", "not of the form"),
+    ],
+)
+def test_bad_fault_specs_are_clear_errors(spec, match):
+    with pytest.raises(ValueError, match=match):
+        parse_faults(spec, AGENTS)
+
+
+# ---------------------------------------------------------------- injector semantics
+
+
+def _obs(t: float) -> dict:
+    return {a: {"ego/eef": np.full(2, t, np.float32), "con/state": np.full(3, t, np.float32)} for a in AGENTS}
+
+
+def test_delay_noise_and_drop_take_effect():
+    plan = parse_faults("arm0=delay:2;arm1=noise:0.5,drop:1", AGENTS)
+    injector = FaultInjector(plan, np.random.default_rng(0))
+    seen = [injector.observe(_obs(t)) for t in range(5)]
+    assert [float(s["arm0"]["ego/eef"][0]) for s in seen] == [0, 0, 0, 1, 2]  # two steps late
+    assert [float(s["arm0"]["con/state"][0]) for s in seen] == [0, 0, 0, 1, 2]
+    for t, s in enumerate(seen):
+        assert np.array_equal(s["arm1"]["ego/eef"], np.full(2, t))  # ego untouched
+        assert not np.allclose(s["arm1"]["con/state"], t)  # consensus view noisy
+    noise = np.concatenate([s["arm1"]["con/state"] - t for t, s in enumerate(seen)])
+    assert 0.2 < noise.std() < 1.0
+    assert not any(injector.deliver("arm1") for _ in range(20))  # drop:1 loses every message to arm1
+    assert all(injector.deliver("arm0") for _ in range(20))
+
+
+def test_noise_on_images_stays_uint8():
+    injector = FaultInjector(parse_faults("arm0=noise:0.1", AGENTS), np.random.default_rng(0))
+    image = np.full((4, 4, 3), 128, np.uint8)
+    seen = injector.observe({a: {"ego/wrist_rgb": image, "con/camera_rgb": image} for a in AGENTS})
+    assert seen["arm0"]["con/camera_rgb"].dtype == np.uint8
+    assert not np.array_equal(seen["arm0"]["con/camera_rgb"], image)
+    assert np.array_equal(seen["arm0"]["ego/wrist_rgb"], image)
+    assert np.array_equal(seen["arm1"]["con/camera_rgb"], image)
+
+
+# ---------------------------------------------------------------- rollouts in pusht2
+
+
+class ConstantPolicy(torch.nn.Module):
+    """Stand-in with the policy interface: pushes every arm along +x and records what it sees."""
+
+    def __init__(self, n_obs_steps: int = 2, n_action_steps: int = 1):
+        super().__init__()
+        self.cfg = SimpleNamespace(n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
+        self.seen: list[dict] = []
+
+    def predict_action(self, obs):
+        self.seen.append({a: {k: v.clone() for k, v in o.items()} for a, o in obs.items()})
+        batch = next(iter(obs["arm0"].values())).shape[0]
+        return {a: torch.tensor([1.0, 0.0]).repeat(batch, self.cfg.n_action_steps, 1) for a in obs}
+
+
+@pytest.fixture(scope="module")
+def env():
+    from sheafpolicy.envs.pusht2 import PushT2Env
+
+    env = PushT2Env(max_steps=12)
+    yield env
+    env.close()
+
+
+def test_frozen_arm_does_not_move(env):
+    policy = ConstantPolicy()
+    row, _ = run_episode(env, policy, seed=3, n_obs_steps=2, n_action_steps=1, faults=parse_faults("arm0=freeze:0:8", AGENTS))
+    eef = {a: np.stack([s[a]["ego/eef"][0, -1].numpy() for s in policy.seen]) for a in AGENTS}
+    frozen = np.abs(eef["arm0"][:9] - eef["arm0"][0]).max()
+    assert frozen < 1e-3, frozen  # held still for steps 0..7 (observed up to step 8)
+    assert np.abs(eef["arm1"][8] - eef["arm1"][0]).max() > 0.05  # the other arm moved
+    assert np.abs(eef["arm0"][-1] - eef["arm0"][8]).max() > 0.02  # and arm0 moves after the freeze
+    assert row["faults"] == "arm0=freeze:0:8" and row["steps"] == 12
+
+
+def test_rollouts_are_seeded_and_delay_reaches_the_policy(env):
+    first, second = ConstantPolicy(n_action_steps=4), ConstantPolicy(n_action_steps=4)
+    row_a, frames = run_episode(env, first, seed=5, n_obs_steps=2, n_action_steps=4, record=True)
+    row_b, _ = run_episode(env, second, seed=5, n_obs_steps=2, n_action_steps=4)
+    assert row_a == row_b and len(first.seen) == 3  # 12 steps / 4 actions per chunk
+    assert len(frames) == 13 and frames[0].ndim == 3
+    assert {"success", "pos_err", "coverage", "outcome"} <= set(row_a)
+    delayed = ConstantPolicy(n_action_steps=1)
+    run_episode(env, delayed, seed=5, n_obs_steps=2, n_action_steps=1, faults=parse_faults("arm1=delay:3", AGENTS))
+    clean = ConstantPolicy(n_action_steps=1)
+    run_episode(env, clean, seed=5, n_obs_steps=2, n_action_steps=1)
+    late = np.stack([s["arm1"]["ego/eef"][0, -1].numpy() for s in delayed.seen])
+    now = np.stack([s["arm1"]["ego/eef"][0, -1].numpy() for s in clean.seen])
+    np.testing.assert_array_equal(late[3:], now[:-3])  # arm1 sees its own state 3 steps late
+    np.testing.assert_array_equal(late[:3], np.repeat(now[:1], 3, 0))
+
+
+def test_summary_and_table():
+    rows = [{"success": True, "pos_err": 0.01, "steps": 10, "outcome": "success"},
+            {"success": False, "pos_err": 0.03, "steps": 20, "outcome": "fail"}]
+    summary = summarize(rows)
+    assert summary["success_mean"] == 0.5 and summary["pos_err_mean"] == pytest.approx(0.02)
+    assert summary["outcomes"] == {"fail": 1, "success": 1}
+    table = format_table(["a", "b"], [["x", 1.0], ["yy", 2]])
+    assert table.splitlines()[1].startswith("--") and "1.000" in table
+    with pytest.raises(ValueError, match="no episodes"):
+        summarize([])
+
+
+def test_dropped_message_leaves_the_receivers_embedding_unchanged():
+    from sheafpolicy.evaluate.rollout import message_hook
+    from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+
+    config = PolicyConfig(
+        method="latenttom_sl", agents=AGENTS, edges=[[0, 1]],
+        obs_shapes={a: {"ego/eef": (2,), "con/state": (3,)} for a in AGENTS}, action_dims={a: 2 for a in AGENTS},
+        horizon=4, n_action_steps=2, ego_dim=4, con_dim=4, encoder_hidden=(8,), down_dims=(8, 16),
+        diffusion_step_embed_dim=8, tom_hidden=(8,), confidence_hidden=8, sl_steps=3,
+    )
+    policy = LatentToMPolicy(config)
+    h_con = [torch.randn(1, 4), torch.randn(1, 4)]
+    injector = FaultInjector(parse_faults("arm1=drop:1", AGENTS), np.random.default_rng(0))
+    policy.reset()
+    repaired = policy.exchange(h_con, message_hook(injector, AGENTS))
+    assert torch.equal(repaired[1], h_con[1])  # arm1 never heard from arm0
+    assert not torch.allclose(repaired[0], h_con[0])  # arm0 did hear from arm1
+    policy.reset()
+    clean = policy.exchange(h_con, message_hook(FaultInjector(parse_faults(None, AGENTS), np.random.default_rng(0)), AGENTS))
+    assert not torch.allclose(clean[1], h_con[1])
+    torch.testing.assert_close(clean, policy.exchange(h_con))  # no drop == the plain sheaf diffusion

@@ -1,0 +1,153 @@
+import pytest
+import torch
+
+from sheafpolicy import AgentGraph
+from sheafpolicy.sheaf import CellularSheaf, SheafDiffusionConv, SheafLearner
+
+
+def test_two_agents_one_diffusion_step_is_the_papers_mixing_matrix():
+    sheaf = CellularSheaf(AgentGraph.chain(2), 3)
+    x = torch.randn(5, 2, 3)
+    eta = 0.1
+    mixing = torch.tensor([[1 - eta, eta], [eta, 1 - eta]])
+    assert torch.allclose(sheaf.diffuse(x, 1, eta=eta), torch.einsum("ij,bjd->bid", mixing, x), atol=1e-6)
+
+
+def test_coboundary_sign_convention():
+    sheaf = CellularSheaf(AgentGraph.chain(2), 1)
+    x = torch.tensor([[1.0], [4.0]])
+    assert sheaf.coboundary(x).tolist() == [[3.0]]  # F_v x_v - F_u x_u
+    assert sheaf.energy(x).item() == 9.0
+
+
+def test_ring_example_from_the_readme():
+    sheaf = CellularSheaf(AgentGraph.ring(4), node_dim=2)
+    x = torch.tensor([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    assert sheaf.energy(x).item() == pytest.approx(8.0)
+    assert sheaf.cohomology() == (2, 2)
+    assert sheaf.lambda_max() == pytest.approx(4.0)
+    assert torch.allclose(sheaf.diffuse(x, 1, eta=0.25), 0.5 * x)  # x is an eigenvector, lambda = 2
+
+
+def test_default_eta_is_stable_and_converges_to_the_average():
+    sheaf = CellularSheaf(AgentGraph.ring(6), 2)
+    x = torch.randn(3, 6, 2)
+    eta = sheaf.stable_eta()
+    assert 0 < eta < 2 / sheaf.lambda_max()
+    assert torch.allclose(sheaf.diffuse(x, 200), x.mean(dim=-2, keepdim=True).expand_as(x), atol=1e-5)
+
+
+def test_unstable_eta_is_refused_with_the_bound():
+    sheaf = CellularSheaf(AgentGraph.ring(4), 2)
+    with pytest.raises(ValueError, match=r"2/lambda_max = 0\.5"):
+        sheaf.diffuse(torch.zeros(4, 2), 3, eta=0.6)
+
+
+def test_confidence_weighted_diffusion_moves_low_confidence_agents_more():
+    sheaf = CellularSheaf(AgentGraph.chain(2), 2)
+    x = torch.tensor([[0.0, 0.0], [1.0, 1.0]])
+    weights = torch.tensor([0.1, 1.0])  # agent 0 confident (small step), agent 1 not
+    y = sheaf.diffuse(x, 1, eta=0.4, weights=weights)
+    moved = (y - x).norm(dim=-1)
+    assert moved[1] > 5 * moved[0]
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        sheaf.diffuse(x, 1, eta=0.4, weights=torch.tensor([0.5, 1.5]))
+
+
+def test_weighted_diffusion_converges_to_a_global_section():
+    sheaf = CellularSheaf(AgentGraph.ring(5), 3, maps="orthogonal", init="random")
+    x = torch.randn(5, 3)
+    y = sheaf.diffuse(x, 2000, weights=torch.tensor([0.2, 1.0, 0.5, 0.9, 0.3]))
+    assert sheaf.energy(y).item() < 1e-6 * sheaf.energy(x).item()
+
+
+def test_heterogeneous_stalks_pack_and_unpack():
+    sheaf = CellularSheaf(AgentGraph.chain(3), [2, 3, 4], [1, 2], maps="general", init="random")
+    parts = [torch.randn(5, d) for d in (2, 3, 4)]
+    x = sheaf.pack(parts)
+    assert x.shape == (5, 9)
+    assert all(torch.equal(a, b) for a, b in zip(sheaf.unpack(x), parts))
+    assert sheaf.coboundary(x).shape == (5, 3)
+    f_u, f_v = sheaf.restriction_maps()
+    assert f_u.shape == (2, 2, 4) and torch.count_nonzero(f_u[0, 1:]) == 0  # edge 0 has d_e = 1
+
+
+def test_uniform_pack_gives_node_major_cochains():
+    sheaf = CellularSheaf(AgentGraph.ring(3), 2)
+    parts = [torch.full((4, 2), float(i)) for i in range(3)]
+    x = sheaf.pack(parts)
+    assert x.shape == (4, 3, 2) and x[0, 2, 0] == 2.0
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(node_dim=[2, 3, 2]), "identity maps need"),
+        (dict(node_dim=2, edge_dim=3, maps="orthogonal"), "d_e <= d_u"),
+        (dict(node_dim=[2, 3]), "expected 3"),
+        (dict(node_dim=0), "positive"),
+        (dict(node_dim=2, maps="spline"), "unknown maps kind"),
+        (dict(node_dim=2, maps=(torch.zeros(2, 2, 3), torch.zeros(2, 2, 3))), r"shape \[3, 2, 2\]"),
+    ],
+)
+def test_bad_sheaf_construction_is_a_clear_error(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        CellularSheaf(AgentGraph.ring(3), **kwargs)
+
+
+def test_cochain_shape_mismatch_and_opt_in_finite_check():
+    sheaf = CellularSheaf(AgentGraph.ring(3), 2)
+    with pytest.raises(ValueError, match=r"\[\.\.\., 3, 2\]"):
+        sheaf.laplacian(torch.zeros(4, 2))
+    bad = torch.tensor([[0.0, float("nan")], [0.0, 0.0], [0.0, 0.0]])
+    assert torch.isnan(sheaf.laplacian(bad)).any()  # off by default: no sync in hot paths
+    checked = CellularSheaf(AgentGraph.ring(3), 2, check_finite=True)
+    with pytest.raises(ValueError, match="non-finite"):
+        checked.laplacian(bad)
+
+
+def test_harmonic_extension_on_a_chain_interpolates_linearly():
+    sheaf = CellularSheaf(AgentGraph.chain(5), 1).double()
+    x = torch.zeros(5, 1, dtype=torch.float64)
+    x[0], x[4] = 0.0, 4.0
+    out = sheaf.harmonic_extension(x, [0, 4])
+    assert torch.allclose(out[:, 0], torch.arange(5, dtype=torch.float64))
+
+
+def test_consistency_radius_is_the_largest_edge_disagreement():
+    sheaf = CellularSheaf(AgentGraph.chain(3), 1)
+    x = torch.tensor([[0.0], [1.0], [4.0]])
+    assert sheaf.consistency_radius(x).item() == pytest.approx(3.0)
+
+
+def test_sheaf_diffusion_conv_propagates_the_sheaf_laplacian():
+    torch.manual_seed(0)
+    sheaf = CellularSheaf(AgentGraph.ring(5), 3, maps="general", init="random").double()
+    x = torch.randn(5, 3, 4, dtype=torch.float64)
+    conv = SheafDiffusionConv(4, 3, normalize=False, act=lambda t: t).double()
+    with torch.no_grad():
+        conv.channel_mix.weight.copy_(torch.eye(4))
+    expected = x - sheaf.laplacian(x.permute(2, 0, 1)).permute(1, 2, 0)
+    assert torch.allclose(conv(x, sheaf), expected)
+    normalized = SheafDiffusionConv(4, 3, normalize=True, act=lambda t: t).double()
+    with torch.no_grad():
+        normalized.channel_mix.weight.copy_(torch.eye(4))
+    dense = sheaf.laplacian_matrix(normalized=True).to_dense()
+    flat = x.permute(2, 0, 1).reshape(4, 15)
+    expected = x - (flat @ dense.T).reshape(4, 5, 3).permute(1, 2, 0)
+    assert torch.allclose(normalized(x, sheaf), expected)
+
+
+@pytest.mark.parametrize("kind", ["general", "diagonal", "orthogonal"])
+def test_sheaf_learner_maps_are_differentiable_in_features(kind):
+    torch.manual_seed(0)
+    graph = AgentGraph.ring(4)
+    learner = SheafLearner(5, 3, 2, kind=kind, hidden=8)
+    features = torch.randn(4, 5, requires_grad=True)
+    sheaf = learner(features, graph)
+    f_u, f_v = sheaf.restriction_maps()
+    assert f_u.shape == (4, 2, 3)
+    sheaf.energy(torch.randn(4, 3)).backward()
+    assert features.grad.abs().sum() > 0 and learner.phi[0].weight.grad.abs().sum() > 0
+    if kind == "orthogonal":
+        assert torch.allclose(f_u @ f_u.transpose(-1, -2), torch.eye(2).expand(4, 2, 2), atol=1e-5)
