@@ -259,10 +259,11 @@ class PushT2Expert:
         pushing = all(touching) and not done
         actions = {}
         for arm in range(2):
-            if pushing:  # ride on the contact point, advanced by this step's displacement
+            if pushing:  # keep the contact along d, move by this step's displacement
                 side = np.sign(lateral[arm][0])
                 v = self.speed * MAX_STEP * min(1.0, self.K_DIST * dist) * max(0.0, 1.0 + self.K_YAW * yaw_err * side)
-                target = contacts[arm] - (radius - 0.003) * d + v * push
+                gap = (contacts[arm] - (radius - 0.003) * d - tips[arm]) @ d
+                target = tips[arm] + gap * d + v * push
             else:
                 target = tips[arm] if done else targets[arm]
             a = (target - tips[arm]) / MAX_STEP
