@@ -1,7 +1,26 @@
-"""sheafpolicy: N-agent sheaf-consensus diffusion policies on PyTorch Geometric."""
+"""sheafpolicy: N-agent sheaf-consensus diffusion policies on PyTorch Geometric.
+
+Every public name is importable from here. Names from the heavier layers (the PyG layer,
+the policy, the scenes) are loaded on first use, so ``import sheafpolicy`` for sheaves alone
+stays fast and needs none of the optional extras.
+"""
+
+from importlib import import_module
 
 from sheafpolicy.graph import AgentGraph
-from sheafpolicy.sheaf import CellularSheaf, SheafDiffusionConv, SheafLearner
+from sheafpolicy.sheaf import CellularSheaf, SheafLearner
 
-__all__ = ["AgentGraph", "CellularSheaf", "SheafDiffusionConv", "SheafLearner"]
 __version__ = "0.1.0"
+
+#: public name -> the module that defines it (imported on first access)
+_LAZY = {
+    "SheafDiffusionConv": "sheafpolicy.sheaf.conv",
+}
+
+__all__ = ["AgentGraph", "CellularSheaf", "SheafLearner", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'sheafpolicy' has no attribute {name!r}")

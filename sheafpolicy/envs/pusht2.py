@@ -202,8 +202,8 @@ class PushT2Expert:
     lies within ``HEADING_SPREAD`` of it by construction); :data:`_CONTACT_LINES` gives two
     lines parallel to ``d`` that meet the bar's flat faces, normal to ``d``.  A ray along each line finds the
     contact point ``q_k``; the arm on the left of ``d`` takes the left line.  Each arm goes
-    ``STAGE`` behind its point, slides in, and once both touch both push towards the goal
-    (at most ``MAX_DEVIATION`` off ``d``).  Speed falls with the distance to the goal and
+    ``STAGE`` behind its point, slides in, and once both touch both push along ``d`` turned
+    by ``atan2(K_LAT * lateral_error, along_error)`` (at most ``MAX_DEVIATION``).  Speed falls with the distance to the goal and
     arm k's speed is scaled by ``1 + K_YAW * yaw_err * sign(l_k)``, where ``l_k`` is its
     lateral position: a push left of the centre of mass turns the T clockwise.  The phase
     (approach / slide in / push / done) is a function of the current state only.
@@ -213,7 +213,8 @@ class PushT2Expert:
     SPEED = 0.5  # of MAX_STEP
     K_DIST = 20.0
     K_YAW = 4.0
-    MAX_DEVIATION = np.deg2rad(20.0)
+    MAX_DEVIATION = np.deg2rad(40.0)
+    K_LAT = 4.0
 
     def __init__(self, rng: np.random.Generator | None = None):
         self.rng = rng or np.random.default_rng()
@@ -237,8 +238,8 @@ class PushT2Expert:
         u = to_goal / max(dist, 1e-6)
         d = push_axis(yaw, AWAY_FROM_ARMS)
         n = np.array([-d[1], d[0]])
-        # the push direction: towards the goal, but within MAX_DEVIATION of the face normal
-        dev = np.clip(np.arctan2(u @ n, u @ d), -self.MAX_DEVIATION, self.MAX_DEVIATION)
+        # the push direction: steer the lateral error out (gain K_LAT), within MAX_DEVIATION of d
+        dev = np.clip(np.arctan2(self.K_LAT * (to_goal @ n), to_goal @ d), -self.MAX_DEVIATION, self.MAX_DEVIATION)
         push = np.cos(dev) * d + np.sin(dev) * n
         yaw_err = float(wrap_angle(yaw - env.yaw0))
         lines = [rot2(yaw) @ np.array([offset, 0.0]) for offset in _CONTACT_LINES]

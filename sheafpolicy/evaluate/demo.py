@@ -22,7 +22,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from sheafpolicy.evaluate.cli import summary_table
-from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
+from sheafpolicy.evaluate.evaluator import EvalJob, evaluate_jobs
 from sheafpolicy.evaluate.plots import plot_demo
 from sheafpolicy.evaluate.report import summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text
@@ -112,12 +112,14 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
 
     print(f"[3/4] evaluating both on the same {budget.eval_episodes} unseen start states")
     t = time.perf_counter()
-    summaries, rows_by_method = {}, {}
-    for method in METHODS:
-        video_dir = out / method / "eval" / "videos" if method == "latenttom" else None
-        rows = evaluate_checkpoint(out / method, budget.eval_episodes, workers=workers, video_dir=video_dir)
+    jobs = {
+        m: EvalJob.make(out / m, budget.eval_episodes, video_dir=out / m / "eval" / "videos" if m == "latenttom" else None)
+        for m in METHODS
+    }
+    summaries = {}
+    for method, rows in evaluate_jobs(jobs, workers=workers).items():
         write_csv(rows, out / method / "eval" / "episodes.csv")
-        rows_by_method[method], summaries[method] = rows, summarize(rows)
+        summaries[method] = summarize(rows)
     timings["evaluate"] = time.perf_counter() - t
 
     print("[4/4] writing the figure")

@@ -7,6 +7,7 @@ and the faults, so results do not depend on how episodes are spread over workers
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 from pathlib import Path
 from typing import Any
@@ -14,10 +15,12 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
-from sheafpolicy.evaluate.faults import AgentFaults
+from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
+from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.rollout import run_episode
+from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
 
-__all__ = ["EVAL_SEED", "evaluate_checkpoint", "evaluate_policy", "write_video"]
+__all__ = ["EVAL_SEED", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy", "write_video"]
 
 #: evaluation seeds start here, far from the seeds data collection uses (0, 1, ...).
 EVAL_SEED = 100_000
@@ -65,51 +68,85 @@ def evaluate_policy(
     return rows
 
 
-_WORKER: dict[str, Any] = {}
+@dataclasses.dataclass(frozen=True)
+class EvalJob:
+    """One evaluation of one checkpoint: ``episodes`` seeded episodes under ``faults_spec``."""
+
+    checkpoint: str
+    episodes: int
+    faults_spec: str | None = None
+    seed: int = EVAL_SEED
+    video_dir: str | None = None
+    n_videos: int = 1
+    use_ema: bool = True
+    env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
+
+    @classmethod
+    def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        video_dir = kwargs.pop("video_dir", None)
+        return cls(str(checkpoint), episodes, video_dir=None if video_dir is None else str(video_dir),
+                   env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-def _worker_init(checkpoint: str, env_overrides: dict[str, Any], use_ema: bool) -> None:
-    from sheafpolicy.evaluate.loading import load_run
+#: per process: (checkpoint, use_ema, env_overrides) -> (policy, env), loaded on first use.
+_LOADED: dict[tuple, tuple[Any, Any]] = {}
 
+
+def _loaded(job: EvalJob) -> tuple[Any, Any]:
+    key = (job.checkpoint, job.use_ema, job.env_overrides)
+    if key not in _LOADED:
+        policy, env, _ = load_run(job.checkpoint, use_ema=job.use_ema, env_overrides=dict(job.env_overrides))
+        _LOADED[key] = (policy.eval(), env)
+    return _LOADED[key]
+
+
+def _run_task(task: tuple[str, EvalJob, int, dict[str, AgentFaults]]) -> tuple[str, dict[str, Any]]:
+    name, job, index, faults = task
+    policy, env = _loaded(job)
+    video_dir = None if job.video_dir is None else Path(job.video_dir)
+    return name, _episode(env, policy, index, job.seed, faults, video_dir, job.n_videos)
+
+
+def _worker_init() -> None:
     torch.set_num_threads(1)
-    policy, env, _ = load_run(checkpoint, use_ema=use_ema, env_overrides=env_overrides)
-    _WORKER.update(policy=policy.eval(), env=env)
 
 
-def _worker_episode(args: tuple) -> dict[str, Any]:
-    index, seed, faults, video_dir, n_videos = args
-    return _episode(_WORKER["env"], _WORKER["policy"], index, seed, faults, video_dir, n_videos)
+def evaluate_jobs(jobs: dict[str, EvalJob], workers: int = 1, progress: bool = True) -> dict[str, list[dict[str, Any]]]:
+    """Run every job's episodes (over ``workers`` spawned processes when > 1); rows per job name.
+
+    Fault specs are checked against each checkpoint's agents before any episode runs.
+    """
+    tasks = []
+    for name, job in jobs.items():
+        agents = load_checkpoint(latest_checkpoint(job.checkpoint))[1]["policy_config"]["agents"]
+        faults = parse_faults(job.faults_spec, agents)
+        tasks += [(name, job, k, faults) for k in range(job.episodes)]
+    results: dict[str, list[dict[str, Any]]] = {name: [] for name in jobs}
+    bar = tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress)
+    if workers <= 1 or len(tasks) <= 1:
+        for task in tasks:
+            name, row = _run_task(task)
+            results[name].append(row)
+            bar.update(1)
+    else:
+        with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)), _worker_init) as pool:
+            for name, row in pool.imap_unordered(_run_task, tasks):
+                results[name].append(row)
+                bar.update(1)
+    bar.close()
+    return {name: sorted(rows, key=lambda r: r["episode"]) for name, rows in results.items()}
 
 
 def evaluate_checkpoint(
     checkpoint: str | Path,
     episodes: int,
-    faults_spec: str | None = None,
-    seed: int = EVAL_SEED,
     workers: int = 1,
-    video_dir: str | Path | None = None,
-    n_videos: int = 1,
-    use_ema: bool = True,
-    env_overrides: dict[str, Any] | None = None,
     progress: bool = True,
+    env_overrides: dict[str, Any] | None = None,
+    **kwargs: Any,
 ) -> list[dict[str, Any]]:
-    """Evaluate a run directory or checkpoint; ``workers > 1`` spreads episodes over processes."""
-    from sheafpolicy.evaluate.faults import parse_faults
-    from sheafpolicy.evaluate.loading import load_run
-
-    env_overrides = dict(env_overrides or {})
-    video_dir = None if video_dir is None else Path(video_dir)
-    policy, env, _ = load_run(checkpoint, use_ema=use_ema, env_overrides=env_overrides)
-    faults = parse_faults(faults_spec, list(env.possible_agents))  # errors surface before any worker starts
-    if workers <= 1 or episodes <= 1:
-        try:
-            return evaluate_policy(policy, env, episodes, faults, seed, video_dir, n_videos, progress)
-        finally:
-            env.close()
-    env.close()
-    del policy
-    context = multiprocessing.get_context("spawn")
-    jobs = [(k, seed, faults, video_dir, n_videos) for k in range(episodes)]
-    with context.Pool(min(workers, episodes), _worker_init, (str(checkpoint), env_overrides, use_ema)) as pool:
-        rows = list(tqdm(pool.imap_unordered(_worker_episode, jobs), total=episodes, desc="eval", unit="episode", disable=not progress))
-    return sorted(rows, key=lambda r: r["episode"])
+    """Evaluate one run directory or checkpoint (``kwargs``: the fields of :class:`EvalJob`)."""
+    job = EvalJob.make(checkpoint, episodes, env_overrides=env_overrides, **kwargs)
+    return evaluate_jobs({"run": job}, workers=workers, progress=progress)["run"]
