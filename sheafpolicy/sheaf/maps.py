@@ -52,10 +52,15 @@ class RestrictionMaps(nn.Module):
 
     def __init__(self, layout: StalkLayout, edges: Tensor):
         super().__init__()
-        self.register_buffer("mask", _side_masks(layout, edges), persistent=False)
+        # Uniform stalks have no padding: skipping the mask saves two passes over [2, E, d_e, d].
+        self.register_buffer("mask", None if layout.uniform else _side_masks(layout, edges), persistent=False)
         #: carries the dtype / device of maps that have no tensors of their own (identity)
         self.register_buffer("anchor", torch.zeros(()), persistent=False)
         self.edge_dim, self.node_dim = layout.max_edge_dim, layout.max_node_dim
+
+    def masked(self, maps: Tensor) -> Tensor:
+        """Zero the padded entries of stacked maps ``[2, E, D_e, D]`` (heterogeneous stalks only)."""
+        return maps if self.mask is None else maps * self.mask
 
 
 class IdentityMaps(RestrictionMaps):
@@ -88,7 +93,7 @@ class DiagonalMaps(RestrictionMaps):
         self.weights = nn.Parameter(weights)
 
     def forward(self) -> tuple[Tensor, Tensor]:
-        maps = diagonal_maps(self.weights, self.edge_dim, self.node_dim) * self.mask
+        maps = self.masked(diagonal_maps(self.weights, self.edge_dim, self.node_dim))
         return maps[0], maps[1]
 
 
@@ -110,10 +115,12 @@ class OrthogonalMaps(RestrictionMaps):
             generators = torch.randn_like(generators)
         self.generators = nn.Parameter(generators)
         node = layout.node_mask[edges]  # [2, E, D]: the skew generator lives in the d_u x d_u block
-        self.register_buffer("block", node[..., :, None] & node[..., None, :], persistent=False)
+        block = None if layout.uniform else node[..., :, None] & node[..., None, :]
+        self.register_buffer("block", block, persistent=False)
 
     def forward(self) -> tuple[Tensor, Tensor]:
-        maps = orthogonal_maps(self.generators * self.block, self.edge_dim) * self.mask
+        generators = self.generators if self.block is None else self.generators * self.block
+        maps = self.masked(orthogonal_maps(generators, self.edge_dim))
         return maps[0], maps[1]
 
 
@@ -129,7 +136,7 @@ class GeneralMaps(RestrictionMaps):
         self.matrices = nn.Parameter(matrices)
 
     def forward(self) -> tuple[Tensor, Tensor]:
-        maps = self.matrices * self.mask
+        maps = self.masked(self.matrices)
         return maps[0], maps[1]
 
 
