@@ -7,6 +7,8 @@ parameters and ``x``. The build of ``L`` therefore counts. Methods:
 - ``matrix_free``: :meth:`CellularSheaf.laplacian` (gather + einsum + ``index_add``).
 - ``assembled_spmm``: :meth:`CellularSheaf.laplacian_matrix` (sparse COO assembly + coalesce)
   each step, then ``torch.sparse.mm``.
+- ``assembled_gather``: the same assembly, then ``index_add(rows, values * x[cols])`` on the
+  coalesced matrix (``torch.sparse.mm``'s backward forms a dense ``[N d, N d]`` product).
 - ``nsd_spmm``: the Neural Sheaf Diffusion approach: COO block indices built once (vectorised);
   per step only the values (diagonal blocks :math:`\sum F^\top F`, off-diagonal blocks
   :math:`-F_u^\top F_v` and their transposes) and an uncoalesced spmm
@@ -46,18 +48,19 @@ from sheafpolicy.sheaf import CellularSheaf
 from sheafpolicy.sheaf.operators import degree_blocks, laplacian
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = ("matrix_free", "assembled_spmm", "nsd_spmm", "dense", "proto_nomask", "proto_stacked")
+METHODS = ("matrix_free", "assembled_spmm", "assembled_gather", "nsd_spmm", "dense", "proto_nomask", "proto_stacked")
 SIZES = (100, 1_000, 10_000, 100_000)
 DIMS = (4, 16, 64)
 REPEATS = {100: 15, 1_000: 9, 10_000: 5, 100_000: 3}
 DENSE_MAX_NODES = 1_000
 PROTOTYPE_MAX_NODES = 10_000
 #: timed steps stop once they add up to this many seconds (at least one after the warm-up).
-CASE_TIME_CAP_S = 10.0
+CASE_TIME_CAP_S = 5.0
 #: assembled-matrix cases whose estimated step time is over this are skipped (to keep the run ~10 min).
-STEP_TIME_LIMIT_S = 90.0
-#: measured on the benchmark machine (N=1000, d=16): COO assembly + coalesce + spmm + backward per stored entry.
-ASSEMBLED_SECONDS_PER_NNZ = 2.3e-6
+STEP_TIME_LIMIT_S = 60.0
+#: measured on the benchmark machine (N=1000, d=16), per stored entry of L: assembly + coalesce +
+#: ``torch.sparse.mm`` + backward, and assembly + coalesce + gather spmm + backward.
+SECONDS_PER_NNZ = {"assembled_spmm": 2.3e-6, "assembled_gather": 1.0e-6}
 MEAN_DEGREE = 10
 GIB = 2**30
 
@@ -91,6 +94,14 @@ def block_indices(edges: torch.Tensor, num_nodes: int, dim: int) -> tuple[torch.
     return rows.reshape(-1), cols.reshape(-1)
 
 
+def gather_spmm(matrix: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``matrix @ x.flatten()`` for a coalesced COO matrix, as ``index_add(rows, values * x[cols])``:
+    its backward stays sparse (``torch.sparse.mm``'s backward forms the dense ``grad x^T`` first)."""
+    rows, cols = matrix.indices()
+    flat = x.reshape(-1)
+    return flat.new_zeros(flat.numel()).index_add(0, rows, matrix.values() * flat[cols]).reshape(x.shape)
+
+
 # ------------------------------------------------------------------ the methods
 def make_step(method: str, sheaf: CellularSheaf, x: torch.Tensor):
     """A closure ``() -> y`` for one method (forward only; the caller back-propagates)."""
@@ -100,6 +111,8 @@ def make_step(method: str, sheaf: CellularSheaf, x: torch.Tensor):
         return lambda: sheaf.laplacian(x)
     if method == "assembled_spmm":
         return lambda: torch.sparse.mm(sheaf.laplacian_matrix(), x.reshape(-1, 1)).reshape(n, d)
+    if method == "assembled_gather":
+        return lambda: gather_spmm(sheaf.laplacian_matrix(), x)
     if method == "nsd_spmm":
         rows, cols = block_indices(edges, n, d)
 
@@ -150,7 +163,9 @@ def estimate_bytes(method: str, num_nodes: int, dim: int) -> float:
         "matrix_free": library_maps,
         "proto_nomask": 16 * maps,
         "proto_stacked": 16 * maps,
-        "assembled_spmm": library_maps + 70 * nnz,  # int64 indices, keep-mask, coalesce sort, grads
+        # + the dense [Nd, Nd] product grad_y x^T that torch.sparse.mm's backward forms before masking it
+        "assembled_spmm": library_maps + 70 * nnz + 8 * (num_nodes * dim) ** 2,
+        "assembled_gather": library_maps + 70 * nnz,  # int64 indices, keep-mask, coalesce sort, grads
         "nsd_spmm": library_maps + 40 * nnz,  # int64 rows/cols once, values, gather, product, grads
         "dense": library_maps + 20 * (num_nodes * dim) ** 2,
     }
@@ -254,6 +269,14 @@ def _cell(result: dict | None) -> str:
     return f"{result['median_ms']:.3g} ms{runs} / {result['peak_rss_mb']:.0f} MB"
 
 
+def _speedup(results: dict, baseline: str) -> str:
+    """``median(baseline) / median(matrix_free)`` as text, ``-`` when either did not run."""
+    mf, other = results.get("matrix_free"), results.get(baseline)
+    if mf and other and mf["status"] == other["status"] == "ok":
+        return f"{other['median_ms'] / mf['median_ms']:.1f}x"
+    return "-"
+
+
 def markdown(report: dict) -> str:
     lines = [
         "## Sheaf Laplacian apply, forward + backward (learnable maps rebuilt every step)",
@@ -271,25 +294,25 @@ def markdown(report: dict) -> str:
         "included; from `ru_maxrss` of a forked process per case). Graphs: `E = 5N` unique random pairs",
         "(mean degree 10), `maps='general'`, `init='random'`, float32, `x: [N, d]`.",
         "",
-        "| N | d | " + " | ".join(report["methods"]) + " | matrix-free speed-up vs assembled |",
+        "| N | d | " + " | ".join(report["methods"]) + " | matrix-free speed-up vs assembled (sparse.mm / gather) |",
         "|---|---|" + "---|" * (len(report["methods"]) + 1),
     ]
     for case in report["cases"]:
         res = case["results"]
-        mf, asm = res.get("matrix_free"), res.get("assembled_spmm")
-        ratio = "-"
-        if mf and asm and mf["status"] == asm["status"] == "ok":
-            ratio = f"{asm['median_ms'] / mf['median_ms']:.1f}x"
+        ratio = " / ".join(_speedup(res, m) for m in ("assembled_spmm", "assembled_gather"))
         cells = " | ".join(_cell(res.get(m)) for m in report["methods"])
         lines.append(f"| {case['num_nodes']} | {case['dim']} | {cells} | {ratio} |")
     target = report["target"]
     lines += [
         "",
-        f"Target (matrix-free >= 3x faster than assembled spmm at N=10k, d=16): "
-        f"{target['speedup']} -> {'met' if target['met'] else 'NOT met'}.",
+        f"Target (matrix-free >= 3x faster than assembled spmm at N=10k, d=16): vs sparse.mm "
+        f"{target['speedup_vs_sparse_mm']}, vs assembled + gather spmm {target['speedup']} -> "
+        f"{'met' if target['met'] else 'NOT met'}.",
         "",
         "Methods: `matrix_free` = `CellularSheaf.laplacian`; `assembled_spmm` = `laplacian_matrix()`",
-        "(COO assembly + coalesce) each step + `torch.sparse.mm`; `nsd_spmm` = Neural Sheaf Diffusion's",
+        "(COO assembly + coalesce) each step + `torch.sparse.mm` (its backward forms the dense `[Nd, Nd]`",
+        "product `grad_y x^T` before masking it, hence its memory); `assembled_gather` = the same assembly +",
+        "a gather/`index_add` spmm on the matrix's indices and values (backward stays sparse); `nsd_spmm` = Neural Sheaf Diffusion's",
         "scheme (block indices built once, vectorised; per-step block values + uncoalesced gather/`index_add`",
         "spmm, as `torch_sparse.spmm`); `dense` = dense `[Nd, Nd]` L each step (N <= 1000);",
         "`proto_nomask` / `proto_stacked` = prototypes of a faster core (no stalk-mask product for uniform",
@@ -337,8 +360,8 @@ def main() -> None:
                 results[method] = None
             elif estimate > budget:
                 results[method] = {"status": f"skipped (memory: {estimate / 1e9:.1f} GB est.)", "estimate_gb": estimate / 1e9}
-            elif method == "assembled_spmm" and nnz * ASSEMBLED_SECONDS_PER_NNZ > STEP_TIME_LIMIT_S:
-                seconds = nnz * ASSEMBLED_SECONDS_PER_NNZ
+            elif nnz * SECONDS_PER_NNZ.get(method, 0.0) > STEP_TIME_LIMIT_S:
+                seconds = nnz * SECONDS_PER_NNZ[method]
                 results[method] = {"status": f"skipped (time: {seconds:.0f} s per step est.)", "estimate_gb": estimate / 1e9}
             else:
                 repeats = max(1, round(REPEATS.get(n, 3) * args.repeat_scale))
@@ -349,12 +372,16 @@ def main() -> None:
     bar.close()
 
     target_case = next((c for c in cases if c["num_nodes"] == 10_000 and c["dim"] == 16), None)
-    speedup, met = "not run", False
+    target = {"case": "N=10000, d=16, matrix_free vs assembled (assembled_gather: the faster assembled path)"}
     if target_case:
-        mf, asm = target_case["results"].get("matrix_free"), target_case["results"].get("assembled_spmm")
-        if mf and asm and mf["status"] == asm["status"] == "ok":
-            ratio = asm["median_ms"] / mf["median_ms"]
-            speedup, met = f"{ratio:.1f}x", ratio >= 3.0
+        res = target_case["results"]
+        target["speedup_vs_sparse_mm"] = _speedup(res, "assembled_spmm")
+        if target["speedup_vs_sparse_mm"] == "-" and res.get("assembled_spmm"):
+            target["speedup_vs_sparse_mm"] = f"cannot run ({res['assembled_spmm']['status']})"
+        target["speedup"] = _speedup(res, "assembled_gather")
+        target["met"] = target["speedup"] != "-" and float(target["speedup"][:-1]) >= 3.0
+    else:
+        target.update(speedup_vs_sparse_mm="not run", speedup="not run", met=False)
     report = {
         "benchmark": "sheaf Laplacian apply, forward + backward, learnable general maps rebuilt each step",
         "command": ".venv/bin/python benchmarks/sheaf_ops.py" + (
@@ -368,7 +395,7 @@ def main() -> None:
         "memory_measure": "peak_rss_mb: ru_maxrss of the forked case process minus its RSS at start (all allocations, torch included)",
         "time_measure": "median wall time of one step: maps from parameters + L x + backward of <Lx, g>, after one warm-up",
         "methods": list(args.methods),
-        "target": {"case": "N=10000, d=16, matrix_free vs assembled_spmm", "speedup": speedup, "met": met},
+        "target": target,
         "total_s": time.perf_counter() - started,
         "cases": cases,
     }

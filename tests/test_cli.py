@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch
 
 from sheafpolicy.evaluate import cli as eval_cli
 from sheafpolicy.train import cli as train_cli
@@ -44,3 +45,65 @@ def test_eval_without_checkpoint_exits_2(tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
     assert eval_cli.main(["--ckpt", str(tmp_path), "--episodes", "0"]) == 2
     assert "--episodes must be >= 1" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- end to end on a tiny budget
+
+TINY = ["steps=3", "batch_size=4", "warmup_steps=1", "policy.down_dims=8,16", "policy.encoder_hidden=8",
+        "policy.ego_dim=4", "policy.con_dim=4", "policy.diffusion_step_embed_dim=8", "policy.num_inference_steps=2"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from sheafpolicy.data.collect import main as collect_main
+
+    path = tmp_path_factory.mktemp("data") / "pusht2.zarr"
+    assert collect_main(["--task", "pusht2", "--episodes", "4", "--out", str(path), "--quiet", "--obs_mode", "state"]) == 0
+    return path
+
+
+def _train_and_eval(dataset, run_dir, method, capsys):
+    import json
+
+    args = ["--task", "pusht2", "--method", method, "--data", str(dataset), "--out", str(run_dir)]
+    assert train_cli.main([*args, *TINY, "progress=false"]) == 0
+    assert json.loads((run_dir / "config.json").read_text())["method"] == method
+    assert eval_cli.main(["--ckpt", str(run_dir), "--episodes", "2", "--workers", "1", "--env-option", "max_steps=6",
+                          "--faults", "arm0=freeze:0:3", "--out", str(run_dir / "ev")]) == 0
+    out = capsys.readouterr().out
+    assert "success rate" in out and "episodes.csv" in out
+    lines = (run_dir / "ev" / "episodes.csv").read_text().splitlines()
+    assert len(lines) == 3 and "arm0=freeze:0:3" in lines[1]
+
+
+def test_cli_collect_train_eval(dataset, tmp_path, capsys):
+    _train_and_eval(dataset, tmp_path / "run", "latenttom_sl", capsys)
+    args = ["--task", "pusht2", "--method", "latenttom_sl", "--data", str(dataset), "--out", str(tmp_path / "run")]
+    assert train_cli.main([*args, *TINY]) == 2  # the run exists: needs --resume
+    assert "--resume" in capsys.readouterr().err
+
+
+def test_cli_resume_equals_an_uninterrupted_run(dataset, tmp_path):
+    import shutil
+
+    from sheafpolicy.train import latest_checkpoint, load_checkpoint
+
+    def run(out, *extra):
+        args = ["--task", "pusht2", "--method", "latenttom", "--data", str(dataset), "--out", str(out)]
+        return train_cli.main([*args, *TINY, "steps=4", "checkpoint_every=2", "keep_checkpoints=5", "progress=false", *extra])
+
+    assert run(tmp_path / "full") == 0 and run(tmp_path / "split") == 0
+    shutil.rmtree(tmp_path / "split" / "checkpoints" / "step_00000004")  # as if stopped after step 2
+    assert train_cli.main(["--out", str(tmp_path / "split"), "--resume"]) == 0
+    full, _ = load_checkpoint(latest_checkpoint(tmp_path / "full"))
+    split, state = load_checkpoint(latest_checkpoint(tmp_path / "split"))
+    assert state["step"] == 4
+    for group in full:
+        for name, tensor in full[group].items():
+            assert torch.equal(tensor, split[group][name]), (group, name)
+    assert (tmp_path / "full" / "metrics.csv").read_text().count("\n") == (tmp_path / "split" / "metrics.csv").read_text().count("\n")
+
+
+@pytest.mark.parametrize("method", ["cdp", "nddp", "ncddp", "latenttom"])
+def test_cli_every_method(dataset, tmp_path, capsys, method):
+    _train_and_eval(dataset, tmp_path / method, method, capsys)

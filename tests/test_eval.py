@@ -122,12 +122,18 @@ def test_frozen_arm_does_not_move(env):
     assert row["faults"] == "arm0=freeze:0:8" and row["steps"] == 12
 
 
-def test_rollouts_are_seeded_and_delay_reaches_the_policy(env):
+def test_rollouts_are_seeded_and_delay_reaches_the_policy(env, tmp_path):
+    from sheafpolicy.envs import save_video
+
     first, second = ConstantPolicy(n_action_steps=4), ConstantPolicy(n_action_steps=4)
     row_a, frames = run_episode(env, first, seed=5, n_obs_steps=2, n_action_steps=4, record=True)
     row_b, _ = run_episode(env, second, seed=5, n_obs_steps=2, n_action_steps=4)
     assert row_a == row_b and len(first.seen) == 3  # 12 steps / 4 actions per chunk
     assert len(frames) == 13 and frames[0].ndim == 3
+    import imageio.v2 as imageio
+
+    video = save_video(frames, tmp_path / "episode.mp4", fps=10)
+    assert len(imageio.mimread(video)) == 13
     assert {"success", "pos_err", "coverage", "outcome"} <= set(row_a)
     delayed = ConstantPolicy(n_action_steps=1)
     run_episode(env, delayed, seed=5, n_obs_steps=2, n_action_steps=1, faults=parse_faults("arm1=delay:3", AGENTS))
@@ -172,3 +178,36 @@ def test_dropped_message_leaves_the_receivers_embedding_unchanged():
     clean = policy.exchange(h_con, message_hook(FaultInjector(parse_faults(None, AGENTS), np.random.default_rng(0)), AGENTS))
     assert not torch.allclose(clean[1], h_con[1])
     torch.testing.assert_close(clean, policy.exchange(h_con))  # no drop == the plain sheaf diffusion
+
+
+# ---------------------------------------------------------------- checkpoints -> episodes
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    from test_train import train_toy_run
+
+    run_dir = tmp_path_factory.mktemp("run")
+    train_toy_run(run_dir, "latenttom_sl")
+    return run_dir
+
+
+def test_checkpoint_evaluation_is_seeded_and_checks_faults(toy_run, tmp_path):
+    from sheafpolicy.evaluate import evaluate_checkpoint
+
+    rows = evaluate_checkpoint(toy_run, 2, faults_spec="arm1=drop:0.5", video_dir=tmp_path, progress=False)
+    assert [r["episode"] for r in rows] == [0, 1] and all(r["steps"] == 10 for r in rows)  # max_steps from the meta
+    assert rows[0]["faults"] == "arm1=drop:0.5" and (tmp_path / "episode_000.mp4").is_file() and "video" not in rows[1]
+    again = evaluate_checkpoint(toy_run, 1, faults_spec="arm1=drop:0.5", progress=False)
+    assert again[0] == {k: v for k, v in rows[0].items() if k != "video"}
+    with pytest.raises(ValueError, match="unknown agent 'arm5'"):
+        evaluate_checkpoint(toy_run, 1, faults_spec="arm5=delay:1", progress=False)
+
+
+@pytest.mark.slow
+def test_worker_processes_give_the_same_rows(toy_run):
+    from sheafpolicy.evaluate import evaluate_checkpoint
+
+    serial = evaluate_checkpoint(toy_run, 3, faults_spec="arm0=noise:0.1", progress=False)
+    parallel = evaluate_checkpoint(toy_run, 3, faults_spec="arm0=noise:0.1", workers=2, progress=False)
+    assert parallel == serial

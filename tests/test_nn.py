@@ -1,7 +1,5 @@
 """Building blocks: U-Net, schedulers, encoders, normaliser, EMA, ModuleStack, and an overfit check."""
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -18,6 +16,7 @@ from sheafpolicy.nn import (
     make_noise_scheduler,
     sample_with_scheduler,
 )
+from sheafpolicy.nn.unet import Conv1d
 
 
 def test_unet_shapes_conditioning_and_divisibility():
@@ -33,6 +32,15 @@ def test_unet_shapes_conditioning_and_divisibility():
         net(torch.randn(2, 6, 3), k, torch.randn(2, 5))
     with pytest.raises(ValueError, match="n_groups"):
         ConditionalUnet1D(3, 5, down_dims=(6, 16), n_groups=4)
+
+
+@pytest.mark.parametrize("kernel, stride, padding, batch, length", [(5, 1, 2, 1, 16), (3, 2, 1, 2, 8), (1, 1, 0, 1, 4), (5, 1, 2, 64, 16)])
+def test_conv1d_matmul_path_equals_the_convolution(kernel, stride, padding, batch, length):
+    """Small inputs take the unfold + matmul path, large ones the convolution; both equal F.conv1d."""
+    torch.manual_seed(0)
+    conv = Conv1d(6, 4, kernel, stride, padding)
+    x = torch.randn(batch, 6, length)
+    torch.testing.assert_close(conv(x), torch.nn.functional.conv1d(x, conv.weight, conv.bias, stride, padding))
 
 
 def test_scheduler_factory_uses_diffusers_with_dp_defaults():
@@ -142,8 +150,8 @@ def test_diffusion_head_overfits_tiny_dataset_with_few_ddim_steps():
     net = ConditionalUnet1D(2, 4, diffusion_step_embed_dim=16, down_dims=(16, 32), kernel_size=3, n_groups=4)
     train = make_noise_scheduler("ddpm", 50)
     opt = torch.optim.AdamW(net.parameters(), lr=3e-3)
-    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 1500)
-    for _ in range(1500):
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, 800)
+    for _ in range(800):
         x0 = trajectories.repeat(8, 1, 1)
         eps = torch.randn_like(x0)
         k = torch.randint(0, 50, (x0.shape[0],))

@@ -258,6 +258,21 @@ def test_tom_predictor_input_target_and_gradient_path():
             assert all(float(p.grad[i].abs().sum()) > 0 for i in range(cfg.num_agents))
 
 
+def test_shared_tom_predictor_is_conditioned_on_the_pair():
+    torch.manual_seed(0)
+    cfg = make_config("latenttom", n=3, edges=[[0, 1], [1, 2], [0, 2]], tom_predictor="shared")
+    policy = LatentToMPolicy(cfg)
+    batch = make_batch(cfg)
+    out = policy.compute_loss(batch)
+    out["tom"].backward()
+    assert policy.tom.mlp[0].weight.grad.abs().sum() > 0
+    h = torch.randn(3, cfg.con_dim)
+    assert not torch.allclose(policy.tom(h, 0, 1), policy.tom(h, 0, 2))  # one network, told whom it predicts
+    agent = policy.eval().agent(0)
+    estimates = agent.predict_neighbours(h)
+    torch.testing.assert_close(estimates["arm2"], policy.tom(h, 0, 2))
+
+
 # ----------------------------------------------------------------------------- short trainings
 def scene_batch(cfg, b, generator, noisy_agent=None, noise_std=0.0):
     """A shared scene s; each agent's ego state and action depend on s; con/state is a view of s
@@ -292,16 +307,22 @@ def test_noisy_consensus_view_gets_lower_confidence():
 
 
 def _consensus_variance(use_tom: bool) -> tuple[float, float]:
-    """Train the consensus encoders on L_nc (+ L_tom). The agents' consensus views are independent;
-    each agent's ego state is what its neighbour sees."""
+    """Train the consensus encoders on L_nc (+ L_tom) with the default weights. Each agent's
+    consensus view is the shared scene ``s`` plus a larger agent-specific nuisance (local cameras);
+    each agent's ego state is a function of ``s``. Returns the variance of h^con across samples
+    (mean over agents and coordinates) before and after."""
     torch.manual_seed(0)
     g = torch.Generator().manual_seed(0)
     cfg = make_config("latenttom")
     policy = LatentToMPolicy(cfg)
 
     def views(b):
-        x = [torch.randn(b, 1, 4, generator=g).expand(b, 2, 4) for _ in range(2)]
-        return {"arm0": {"con/state": x[0], "ego/eef": x[1][..., :3]}, "arm1": {"con/state": x[1], "ego/eef": x[0][..., :3]}}
+        s = torch.randn(b, 1, 2, generator=g).expand(b, 2, 2)
+        ego = torch.cat([s, s[..., :1] * s[..., 1:]], dim=-1)
+        return {
+            a: {"con/state": torch.cat([s, 3.0 * torch.randn(b, 1, 2, generator=g).expand(b, 2, 2)], -1), "ego/eef": ego}
+            for a in cfg.agents
+        }
 
     def variance():
         with torch.no_grad():
@@ -326,5 +347,5 @@ def _consensus_variance(use_tom: bool) -> tuple[float, float]:
 def test_consensus_loss_alone_collapses_and_tom_prevents_it():
     start, collapsed = _consensus_variance(use_tom=False)
     _, kept = _consensus_variance(use_tom=True)
-    assert collapsed < 0.05 * start, (start, collapsed)
-    assert kept > 0.3 * start, (start, kept)
+    assert collapsed < 0.02 * start, (start, collapsed)  # a constant embedding
+    assert kept > 0.15 * start and kept > 10 * collapsed, (start, kept, collapsed)

@@ -17,7 +17,7 @@ from sheafpolicy.train.sampler import StepBatchSampler
 from sheafpolicy.train.state import capture_rng_state, optimizer_from_payload, optimizer_to_payload, restore_rng_state
 
 AGENTS = ("arm0", "arm1")
-N_OBS, HORIZON, EGO, CON, ACT = 2, 4, 3, 5, 2
+N_OBS, HORIZON, EGO, CON, ACT = 2, 4, 2, 8, 2  # pusht2's sizes, so test_eval can roll checkpoints out
 
 
 class SyntheticSequences(torch.utils.data.Dataset):
@@ -278,7 +278,7 @@ class SyntheticDataset(SyntheticSequences):
     """Adds the data layer's ``meta()`` and ``normalizer_data()`` to the synthetic items."""
 
     def meta(self):
-        return {"task": "synthetic", "options": {}, "agents": list(AGENTS),
+        return {"task": "pusht2", "options": {"max_steps": 10}, "agents": list(AGENTS),
                 "obs_shapes": {a: {"ego/eef": [EGO], "con/state": [CON]} for a in AGENTS},
                 "action_dims": {a: ACT for a in AGENTS}}
 
@@ -289,18 +289,30 @@ class SyntheticDataset(SyntheticSequences):
         }
 
 
+TOY_POLICY = dict(horizon=HORIZON, n_action_steps=2, ego_dim=4, con_dim=4, encoder_hidden=(8,), down_dims=(8, 16),
+                  diffusion_step_embed_dim=8, tom_hidden=(8,), confidence_hidden=8, num_inference_steps=2)
+
+
+def train_toy_run(run_dir: Path, method: str, steps: int = 3) -> Trainer:
+    """A run directory as `sheafpolicy train` leaves it, trained on synthetic pusht2-shaped data."""
+    from sheafpolicy.train.build import build_policy
+
+    dataset = SyntheticDataset()
+    config = tiny_config(steps=steps, method=method, policy=TOY_POLICY)
+    policy = build_policy(config, dataset.meta())
+    policy.fit_normalizer(dataset.normalizer_data())
+    extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": dataset.meta()}
+    trainer = Trainer(config, policy, dataset, run_dir, extra_state=extra)
+    trainer.fit()
+    return trainer
+
+
 def test_built_policy_round_trips_through_a_checkpoint(tmp_path):
     from sheafpolicy.train.build import build_policy, load_policy
 
-    dataset = SyntheticDataset()
-    policy_overrides = dict(horizon=HORIZON, n_action_steps=2, ego_dim=4, con_dim=4, encoder_hidden=(8,),
-                            down_dims=(8, 16), diffusion_step_embed_dim=8, num_inference_steps=2)
-    config = tiny_config(steps=3, method="latenttom_sl", policy=policy_overrides)
-    policy = build_policy(config, dataset.meta())
-    policy.fit_normalizer(dataset.normalizer_data())
-    assert policy.cfg.edges == [[0, 1]] and policy.cfg.method == "latenttom_sl"
-    trainer = Trainer(config, policy, dataset, tmp_path, extra_state={"policy_config": policy.cfg.to_dict()})
-    trainer.fit()
+    trainer = train_toy_run(tmp_path, "latenttom_sl")
+    dataset, config = trainer.dataset, trainer.config
+    assert trainer.policy.cfg.edges == [[0, 1]] and trainer.policy.cfg.method == "latenttom_sl"
     obs = {a: {k: v[None] for k, v in dataset[0]["obs"][a].items()} for a in AGENTS}
     for use_ema, reference in ((True, trainer.ema.model), (False, trainer.policy)):
         loaded, state = load_policy(tmp_path, use_ema=use_ema)

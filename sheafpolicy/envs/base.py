@@ -96,7 +96,12 @@ class MultiArmEnv(ParallelEnv):
             raise ValueError(f"con_view must be one of {CON_VIEWS}, got {con_view!r}")
         if con_noise < 0 or not 0 <= con_dropout < 1:
             raise ValueError(f"need con_noise >= 0 and 0 <= con_dropout < 1, got {con_noise}, {con_dropout}")
+        if con_view == "shared" and (con_noise > 0 or con_dropout > 0):
+            raise ValueError("con_noise / con_dropout make each agent's view differ: use con_view='local'")
         self.n_arms = n_arms
+        self.base_options = dict(n_arms=n_arms, obs_mode=obs_mode, con_view=con_view, con_noise=float(con_noise),
+                                 con_dropout=float(con_dropout), image_size=int(image_size),
+                                 max_steps=int(max_steps or self.default_max_steps))
         self.obs_mode, self.con_view = obs_mode, con_view
         self.con_noise, self.con_dropout = float(con_noise), float(con_dropout)
         self.image_size, self.render_size = int(image_size), tuple(render_size)
@@ -112,6 +117,19 @@ class MultiArmEnv(ParallelEnv):
         self._rng = np.random.default_rng(seed)
         self._last_con: dict[int, dict[str, np.ndarray]] = {}
         self.t = 0
+
+    task_options: dict = {}
+
+    @property
+    def config(self) -> dict:
+        """Every option needed to rebuild this env with ``make(self.name, **self.config)`` (JSON-able)."""
+        return {**self.task_options, **self.base_options}
+
+    def graph(self):
+        """The agent graph the task is meant for (default: every pair of arms shares the workspace)."""
+        from sheafpolicy.graph import AgentGraph
+
+        return AgentGraph.complete(self.n_arms)
 
     # -- hooks for tasks ---------------------------------------------------------------
     def scene_spec(self) -> SceneSpec:
@@ -144,6 +162,24 @@ class MultiArmEnv(ParallelEnv):
 
     def reward(self) -> float:
         raise NotImplementedError
+
+    #: the commanded tip stays this close to the measured one (no wind-up when blocked)
+    WINDUP = 0.04
+
+    def integrate_target(self, arm: int, delta_tip: np.ndarray, delta_tilt: float = 0.0,
+                         tilt_range: tuple[float, float] = (-2.4, 0.3)) -> None:
+        """Move arm ``arm``'s commanded ``(tip, tilt)`` in ``self.targets`` by the deltas and command it.
+
+        Integrating the command (instead of adding to the measured tip) keeps a loaded arm
+        from sagging step by step; the command is held within ``WINDUP`` of the measured tip.
+        """
+        tip = self.scene.data.site_xpos[self.scene.tip_ids[arm]]
+        target = np.clip(self.targets[arm][:3] + delta_tip, tip - self.WINDUP, tip + self.WINDUP)
+        target[2] = np.clip(target[2], 0.02, 0.45)
+        tilt = self.scene.tool_elevation(arm)
+        tilt = np.clip(self.targets[arm][3] + delta_tilt, tilt - 5 * self.WINDUP, tilt + 5 * self.WINDUP)
+        self.targets[arm] = np.array([*target, np.clip(tilt, *tilt_range)])
+        self.scene.command_arm(arm, target, self.targets[arm][3])
 
     # -- frames --------------------------------------------------------------------------
     def frame(self, arm: int) -> tuple[float, float, float]:

@@ -113,7 +113,7 @@ class PushT2Env(MultiArmEnv):
                 raise ValueError(f"{nm} must be > 0, got {v}")
         self.friction = friction
         self.mu = (friction_left, friction_right) if friction == "asymmetric" else (friction_nominal,) * 2
-        self.options = dict(friction=friction, friction_left=friction_left, friction_right=friction_right,
+        self.task_options = dict(friction=friction, friction_left=friction_left, friction_right=friction_right,
                             friction_nominal=friction_nominal)
         kwargs.setdefault("n_arms", 2)
         if kwargs["n_arms"] != 2:
@@ -126,7 +126,7 @@ class PushT2Env(MultiArmEnv):
         self.t_grid = t_points()
 
     def scene_spec(self) -> SceneSpec:
-        return SceneSpec(bases=[(-0.2, -0.45, np.pi / 2), (0.2, -0.45, np.pi / 2)],
+        return SceneSpec(bases=[(-0.2, -0.4, np.pi / 2), (0.2, -0.4, np.pi / 2)],
                          objects=t_block_xml(*self.mu), table_half=(0.5, 0.5))
 
     # -- state ----------------------------------------------------------------------------
@@ -142,7 +142,7 @@ class PushT2Env(MultiArmEnv):
         yaw0 = float(wrap_angle(rng.integers(2) * np.pi + rng.uniform(-YAW_SPREAD, YAW_SPREAD)))
         axis = push_axis(yaw0, AWAY_FROM_ARMS)
         heading = np.arctan2(axis[1], axis[0]) + rng.uniform(-HEADING_SPREAD, HEADING_SPREAD)
-        dist = rng.uniform(0.1, 0.18)
+        dist = rng.uniform(0.1, 0.16)
         self.goal = pos + dist * np.array([np.cos(heading), np.sin(heading)])
         self.yaw0 = yaw0
         d.qpos[self.t_qadr: self.t_qadr + 3] = [pos[0], pos[1], T_HALF_HEIGHT]
@@ -150,7 +150,7 @@ class PushT2Env(MultiArmEnv):
         d.mocap_pos[self.goal_mocap] = [self.goal[0], self.goal[1], 0]
         d.mocap_quat[self.goal_mocap] = [np.cos(yaw0 / 2), 0, 0, np.sin(yaw0 / 2)]
         for i, x in enumerate((-0.2, 0.2)):
-            rest = np.array([x + rng.uniform(-0.03, 0.03), -0.27 + rng.uniform(-0.03, 0.02), TIP_HEIGHT])
+            rest = np.array([x + rng.uniform(-0.03, 0.03), -0.25 + rng.uniform(-0.03, 0.02), TIP_HEIGHT])
             self.scene.set_arm(i, rest, -np.pi / 2)
         self.max_yaw_err = 0.0
 
@@ -213,8 +213,8 @@ class PushT2Expert:
     SPEED = 0.5  # of MAX_STEP
     K_DIST = 20.0
     K_YAW = 4.0
-    MAX_DEVIATION = np.deg2rad(40.0)
-    K_LAT = 4.0
+    MAX_DEVIATION = np.deg2rad(45.0)
+    K_LAT = 8.0
 
     def __init__(self, rng: np.random.Generator | None = None):
         self.rng = rng or np.random.default_rng()

@@ -30,17 +30,19 @@ def ring_bases(n_arms: int, radius: float, start_angle: float = -np.pi / 2) -> l
 
 @dataclass
 class SceneSpec:
-    """Everything :func:`build_scene_xml` needs; tasks fill ``objects`` / ``equality`` / ``attachments``."""
+    """Everything :func:`build_scene_xml` needs; tasks fill ``objects`` / ``equality`` / ``contact``
+    (MJCF ``<contact>`` children, e.g. excludes) / ``attachments``."""
 
     bases: list[tuple[float, float, float]]
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
     objects: str = ""
     equality: str = ""
+    contact: str = ""
     attachments: list[str] | None = None
     wrist_camera: tuple[str, str] = WRIST_CAMERA_DOWN
     table_half: tuple[float, float] = (0.6, 0.6)
     table_friction: float = 0.05
-    timestep: float = 0.002
+    timestep: float = 0.004
     solver: str = "Newton"
     iterations: int = 50
     cone: str = "pyramidal"
@@ -89,6 +91,7 @@ def build_scene_xml(spec: SceneSpec) -> str:
     {arms}
     {spec.objects}
   </worldbody>
+  <contact>{spec.contact}</contact>
   <equality>{spec.equality}</equality>
   <actuator>{actuators}</actuator>
 </mujoco>"""
@@ -113,12 +116,11 @@ class Scene:
         self.actuator_ids = np.array([[m.actuator(f"arm{i}/a{j}").id for j in range(4)] for i in range(self.n_arms)])
         self.tip_ids = np.array([m.site(f"arm{i}/tip").id for i in range(self.n_arms)])
         self.base_pose = np.array(spec.bases, dtype=float)
-        # geom -> arm index for the arm's own links (held objects are not "arm" geoms).
+        # geom -> arm index for every colliding geom of the arm (links and held objects).
         self.geom_arm = np.full(m.ngeom, -1)
         for i in range(self.n_arms):
-            for k in range(1, 5):
-                body = m.body(f"arm{i}/l{k}").id
-                self.geom_arm[(m.geom_bodyid == body) & (m.geom_contype > 0)] = i
+            in_arm = m.body_rootid[m.geom_bodyid] == m.body(f"arm{i}/base").id
+            self.geom_arm[in_arm & (m.geom_contype > 0)] = i
         self._renderers: dict[tuple[int, int], mujoco.Renderer] = {}
 
     # -- frames ----------------------------------------------------------------------

@@ -17,6 +17,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
 from sheafpolicy.evaluate.report import format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import CheckpointError, atomic_write_text
@@ -35,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/eval/<faults>)")
     parser.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
+    parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="override an env option of the dataset, e.g. friction=asymmetric or max_steps=60")
     return parser
 
 
@@ -62,6 +66,17 @@ def summary_table(results: dict[str, dict[str, Any]]) -> str:
     return format_table(header, [r for r in rows if any(c != "-" for c in r[1:])])
 
 
+def parse_env_options(items: list[str]) -> dict[str, Any]:
+    """``["friction=asymmetric", "max_steps=60"]`` -> ``{"friction": "asymmetric", "max_steps": 60}`` (YAML scalars)."""
+    options = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"--env-option {item!r} is not of the form KEY=VALUE")
+        options[key.strip()] = yaml.safe_load(value)
+    return options
+
+
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "nominal"
 
@@ -71,17 +86,21 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
-        out = Path(args.out) if args.out else Path(args.ckpt) / "eval" / _slug(args.faults or "nominal")
+        env_options = parse_env_options(args.env_option)
+        name = " ".join([args.faults or "nominal", *args.env_option])
+        out = Path(args.out) if args.out else Path(args.ckpt) / "eval" / _slug(name)
         rows = evaluate_checkpoint(
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
+            env_overrides=env_options,
         )
     except (ValueError, TypeError, FileNotFoundError, CheckpointError) as exc:
         print(f"sheafpolicy eval: error: {exc}", file=sys.stderr)
         return 2
     summary = summarize(rows)
     write_csv(rows, out / "episodes.csv")
-    atomic_write_text(out / "summary.json", json.dumps({"faults": args.faults or "none", **summary}, indent=2) + "\n")
+    record = {"faults": args.faults or "none", "env_options": env_options, **summary}
+    atomic_write_text(out / "summary.json", json.dumps(record, indent=2) + "\n")
     print(summary_table({Path(args.ckpt).name: summary}))
     print(f"per-episode results: {out / 'episodes.csv'}")
     print(f"summary:             {out / 'summary.json'}")

@@ -44,9 +44,9 @@ class DemoBudget:
     """Sizes of the demo; the defaults finish in about 6 minutes on 2 CPU cores."""
 
     collect_episodes: int = 40
-    train_steps: int = 600
+    train_steps: int = 500
     batch_size: int = 64
-    eval_episodes: int = 12
+    eval_episodes: int = 10
     seed: int = 0
 
     @classmethod
@@ -87,10 +87,10 @@ def _train_side_by_side(configs: dict[str, TrainConfig], out: Path) -> None:
         raise RuntimeError(f"training {', '.join(failed)} failed (see the traceback above)")
 
 
-def _collect(path: Path, episodes: int, seed: int) -> None:
+def _collect(path: Path, episodes: int, seed: int, workers: int) -> None:
     from sheafpolicy.data.collect import collect
 
-    collect("pusht2", path, episodes=episodes, seed=seed, obs_mode="state")
+    collect("pusht2", episodes, path, workers=workers, seed=seed, options={"obs_mode": "state"})
 
 
 def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
@@ -101,7 +101,7 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
     data = out / "pusht2_state.zarr"
     print(f"[1/4] collecting {budget.collect_episodes} expert episodes of pusht2 -> {data}")
     if not data.exists():
-        _collect(data, budget.collect_episodes, budget.seed)
+        _collect(data, budget.collect_episodes, budget.seed, workers)
     timings["collect"] = time.perf_counter() - started
 
     configs = {m: _train_config(m, data, budget) for m in METHODS}
@@ -123,11 +123,7 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
     timings["evaluate"] = time.perf_counter() - t
 
     print("[4/4] writing the figure")
-    figure = plot_demo(
-        {m: out / m / "metrics.csv" for m in METHODS},
-        {m: (summaries[m].get("success_mean", 0.0), summaries[m]["episodes"]) for m in METHODS},
-        out / "demo.png",
-    )
+    figure = plot_demo({m: out / m / "metrics.csv" for m in METHODS}, summaries, out / "demo.png")
     timings["total"] = time.perf_counter() - started
     atomic_write_text(out / "summary.json", json.dumps({"budget": dataclasses.asdict(budget), "timings_s": timings, "results": summaries}, indent=2) + "\n")
     video = next(iter(sorted((out / "latenttom" / "eval" / "videos").glob("*.mp4"))), None)

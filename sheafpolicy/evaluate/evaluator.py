@@ -15,28 +15,16 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from sheafpolicy.envs.video import save_video
 from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.rollout import run_episode
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
 
-__all__ = ["EVAL_SEED", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy", "write_video"]
+__all__ = ["EVAL_SEED", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy"]
 
 #: evaluation seeds start here, far from the seeds data collection uses (0, 1, ...).
 EVAL_SEED = 100_000
-
-
-def write_video(frames: list, path: str | Path, fps: int) -> Path:
-    """Write RGB frames ``[H, W, 3]`` as MP4 (GIF when the suffix is ``.gif``)."""
-    import imageio.v2 as imageio
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".gif":
-        imageio.mimsave(path, frames, duration=1.0 / fps, loop=0)
-    else:
-        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
-    return path
 
 
 def _episode(env, policy, index: int, seed: int, faults, video_dir: Path | None, n_videos: int) -> dict[str, Any]:
@@ -45,7 +33,8 @@ def _episode(env, policy, index: int, seed: int, faults, video_dir: Path | None,
     row, frames = run_episode(env, policy, seed + index, n_obs, n_act, faults=faults, record=record)
     row = {"episode": index, **row}
     if record:
-        row["video"] = str(write_video(frames, video_dir / f"episode_{index:03d}.mp4", env.metadata.get("render_fps", 10)))
+        video_dir.mkdir(parents=True, exist_ok=True)
+        row["video"] = str(save_video(frames, video_dir / f"episode_{index:03d}.mp4", env.metadata.get("render_fps", 10)))
     return row
 
 

@@ -23,12 +23,12 @@ def _smooth(values: list[float], width: int) -> list[float]:
     return out
 
 
-def plot_demo(metrics_csv: dict[str, Path], success: dict[str, tuple[float, int]], path: str | Path) -> Path:
-    """Left: training loss against step per method; right: success rate per method.
+def plot_demo(metrics_csv: dict[str, Path], summaries: dict[str, dict], path: str | Path) -> Path:
+    """Left: diffusion loss against training step per method; right: success rate and goal coverage.
 
-    metrics_csv: ``{method: run_dir/metrics.csv}``; success: ``{method: (rate in [0, 1], episodes)}``.
+    metrics_csv: ``{method: run_dir/metrics.csv}``; summaries: ``{method: report.summarize(rows)}``.
     """
-    fig, (ax_loss, ax_success) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (ax_loss, ax_eval) = plt.subplots(1, 2, figsize=(11, 4))
     for name, csv_path in metrics_csv.items():
         rows = read_metrics(csv_path)
         steps = [r["step"] for r in rows]
@@ -37,13 +37,19 @@ def plot_demo(metrics_csv: dict[str, Path], success: dict[str, tuple[float, int]
         ax_loss.plot(steps, _smooth(values, max(1, len(values) // 20)), label=name)
     ax_loss.set(xlabel="training step", ylabel="diffusion loss (smoothed)", yscale="log", title="training")
     ax_loss.legend()
-    names = list(success)
-    rates = [100 * success[n][0] for n in names]
-    bars = ax_success.bar(names, rates, color=["C0", "C1", "C2", "C3", "C4"][: len(names)])
-    for bar, name in zip(bars, names):
-        ax_success.annotate(f"{rates[names.index(name)]:.0f}% of {success[name][1]}", (bar.get_x() + bar.get_width() / 2, bar.get_height()),
-                            ha="center", va="bottom")
-    ax_success.set(ylabel="success rate (%)", ylim=(0, 105), title="evaluation")
+    names = list(summaries)
+    width = 0.8 / len(names)
+    for k, name in enumerate(names):
+        s = summaries[name]
+        means = [100 * s.get(f"{m}_mean", 0.0) for m in ("success", "coverage")]
+        stds = [0.0, 100 * s.get("coverage_std", 0.0)]
+        xs = [i + (k - (len(names) - 1) / 2) * width for i in range(2)]
+        bars = ax_eval.bar(xs, means, width, yerr=stds, capsize=3, label=f"{name} ({s['episodes']} episodes)")
+        for bar, mean in zip(bars, means):
+            ax_eval.annotate(f"{mean:.0f}%", (bar.get_x() + bar.get_width() / 2, bar.get_height()), ha="center", va="bottom")
+    ax_eval.set_xticks([0, 1], ["success rate", "goal coverage (mean +- std)"])
+    ax_eval.set(ylabel="%", ylim=(0, 105), title="evaluation")
+    ax_eval.legend()
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

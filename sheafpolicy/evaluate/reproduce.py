@@ -104,7 +104,7 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     data = out / "dataset.zarr"
     if not data.exists():
         print(f"collecting {args.collect_episodes} expert episodes of {args.task} -> {data}")
-        collect(args.task, data, episodes=args.collect_episodes, seed=0, obs_mode=args.obs_mode)
+        collect(args.task, args.collect_episodes, data, workers=args.workers, seed=0, options={"obs_mode": args.obs_mode})
     conditions = CONDITIONS.get(args.task, {"nominal": {}})
     results: dict[str, dict[int, dict[str, Any]]] = {}
     for method in args.methods:

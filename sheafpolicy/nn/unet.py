@@ -15,9 +15,10 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ConditionalUnet1D", "SinusoidalPosEmb"]
+__all__ = ["ConditionalUnet1D", "Conv1d", "SinusoidalPosEmb"]
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -36,12 +37,32 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat((angles.sin(), angles.cos()), dim=-1)
 
 
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` (groups=1, dilation=1) that runs small inputs (``B * T_out <= matmul_limit``) as
+    unfold + matmul. Same result; on CPU at batch 1 it is several times faster than a convolution,
+    and under ``vmap`` over agents it becomes one ``bmm`` instead of a slow grouped convolution."""
+
+    matmul_limit = 128
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
+        t_out = (x.shape[-1] + 2 * pad - k) // stride + 1
+        if self.groups != 1 or self.dilation != (1,) or x.shape[0] * t_out > self.matmul_limit:
+            return super().forward(x)
+        cols = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, T_out, k]
+        cols = cols.transpose(-2, -3).flatten(-2)  # [B, T_out, C*k]
+        out = cols @ self.weight.flatten(1).T  # [B, T_out, O]
+        if self.bias is not None:
+            out = out + self.bias
+        return out.transpose(-1, -2)
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length-preserving: ``[B, C_in, T] -> [B, C_out, T]``."""
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, n_groups: int):
         super().__init__(
-            nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
+            Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, out_channels),
             nn.Mish(),
         )
@@ -55,7 +76,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.conv1 = Conv1dBlock(in_channels, out_channels, kernel_size, n_groups)
         self.conv2 = Conv1dBlock(out_channels, out_channels, kernel_size, n_groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * out_channels))
-        self.residual = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+        self.residual = Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
         self.out_channels = out_channels
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
@@ -92,7 +113,7 @@ class ConditionalUnet1D(nn.Module):
         dims = (input_dim, *down_dims)
         levels = list(zip(dims[:-1], dims[1:]))
         self.down = nn.ModuleList(
-            nn.ModuleList([block(i, o), block(o, o), nn.Conv1d(o, o, 3, 2, 1) if n < len(levels) - 1 else nn.Identity()])
+            nn.ModuleList([block(i, o), block(o, o), Conv1d(o, o, 3, 2, 1) if n < len(levels) - 1 else nn.Identity()])
             for n, (i, o) in enumerate(levels)
         )
         self.mid = nn.ModuleList([block(down_dims[-1], down_dims[-1]), block(down_dims[-1], down_dims[-1])])
@@ -100,7 +121,7 @@ class ConditionalUnet1D(nn.Module):
         self.up = nn.ModuleList(
             nn.ModuleList([block(2 * o, i), block(i, i), nn.ConvTranspose1d(i, i, 4, 2, 1)]) for i, o in up_levels
         )
-        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], input_dim, 1))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), Conv1d(down_dims[0], input_dim, 1))
         self.horizon_multiple = 2 ** (len(down_dims) - 1)
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:

@@ -18,8 +18,8 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.nn.schedulers import make_noise_scheduler, sample_with_scheduler
+from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.policy.config import PolicyConfig
 from sheafpolicy.policy.consensus import local_consensus_step
 from sheafpolicy.policy.observations import prepare_observation

@@ -101,14 +101,15 @@ class OrthogonalMaps(RestrictionMaps):
     kind = "orthogonal"
 
     def __init__(self, layout: StalkLayout, edges: Tensor, init: str = "identity"):
-        src, dst = edges.tolist() if edges.numel() else ([], [])
-        for e, (u, v) in enumerate(zip(src, dst)):
-            d_e = layout.edge_dims[e]
-            if d_e > min(layout.node_dims[u], layout.node_dims[v]):
-                raise ValueError(
-                    f"CellularSheaf: orthogonal maps need d_e <= d_u, d_v; edge {e}=({u}, {v}) has "
-                    f"d_e={d_e}, d_u={layout.node_dims[u]}, d_v={layout.node_dims[v]}"
-                )
+        node_dims, edge_dims = torch.tensor(layout.node_dims), torch.tensor(layout.edge_dims, dtype=torch.long)
+        too_wide = (edge_dims > node_dims[edges].amin(dim=0)).nonzero().flatten() if edges.numel() else []
+        if len(too_wide):
+            e = int(too_wide[0])
+            u, v = edges[:, e].tolist()
+            raise ValueError(
+                f"CellularSheaf: orthogonal maps need d_e <= d_u, d_v; edge {e}=({u}, {v}) has "
+                f"d_e={layout.edge_dims[e]}, d_u={layout.node_dims[u]}, d_v={layout.node_dims[v]}"
+            )
         super().__init__(layout, edges)
         generators = torch.zeros(2, edges.shape[1], self.node_dim, self.node_dim)
         if init == "random":

@@ -43,10 +43,9 @@ class StalkLayout:
 
     def __init__(self, node_dims, edge_dims, edges: Tensor, num_nodes: int):
         self.node_dims = _dims(node_dims, num_nodes, "node_dim")
-        src, dst = edges.tolist() if edges.numel() else ([], [])
         if edge_dims is None:
-            edge_dims = [min(self.node_dims[u], self.node_dims[v]) for u, v in zip(src, dst)]
-        self.edge_dims = _dims(edge_dims, len(src), "edge_dim")
+            edge_dims = torch.tensor(self.node_dims)[edges].amin(dim=0).tolist() if edges.numel() else []
+        self.edge_dims = _dims(edge_dims, edges.shape[1], "edge_dim")
         self.uniform = len(set(self.node_dims)) == 1 and len(set(self.edge_dims)) <= 1
         self.max_node_dim = max(self.node_dims)
         self.max_edge_dim = max(self.edge_dims, default=self.max_node_dim)

@@ -1,0 +1,218 @@
+"""``sheafpolicy collect``: run a task's scripted expert and write a zarr replay buffer.
+
+    sheafpolicy collect --task pusht2 --episodes 50 --out pusht2.zarr [--workers 2]
+                        [--seed 0] [--resume] [--keep-failures] [--<task option> VALUE ...]
+
+Episode ``k`` of the attempt stream runs with seed ``seed + k``; by default only successful
+demonstrations are stored (attempts continue until ``--episodes`` are stored).  Each
+finished episode is appended at once, so an interrupted run keeps every completed episode
+and ``--resume`` continues where it stopped.  Task options (``--friction asymmetric``,
+``--n-arms 4``, ``--obs-mode both`` ...) are passed to ``make(task, ...)`` and stored with
+the expert's statistics in the store's attributes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sheafpolicy.data.replay_buffer import ReplayBuffer
+
+_ENV = None  # one env per worker process, built on first use
+
+
+def parse_value(text: str):
+    """``"3"`` -> 3, ``"0.5"`` -> 0.5, ``"true"`` -> True, anything else stays a string."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_task_options(rest: list[str]) -> dict:
+    """``["--friction", "asymmetric", "--n-arms", "4"]`` -> ``{"friction": "asymmetric", "n_arms": 4}``."""
+    options, i = {}, 0
+    while i < len(rest):
+        flag = rest[i]
+        if not flag.startswith("--") or i + 1 >= len(rest) or rest[i + 1].startswith("--"):
+            raise ValueError(f"task options must be '--name value' pairs, got {rest[i:i + 2]}")
+        options[flag[2:].replace("-", "_")] = parse_value(rest[i + 1])
+        i += 2
+    return options
+
+
+def episode_keys(obs: dict, con_view: str) -> dict[tuple[str, str], str]:
+    """(agent, obs subkey) -> store key; a shared ``con/`` view is stored once, from ``arm0``."""
+    keys = {}
+    for agent, o in obs.items():
+        for sub in o:
+            if sub.startswith("con/") and con_view == "shared":
+                if agent == "arm0":
+                    keys[(agent, sub)] = sub
+            else:
+                keys[(agent, sub)] = f"{agent}/{sub}"
+    return keys
+
+
+def run_episode(task: str, options: dict, seed: int) -> tuple[int, dict, dict[str, np.ndarray]]:
+    """One expert episode: ``(seed, final metrics, {store key: [T, ...]})``."""
+    global _ENV
+    from sheafpolicy.envs import make, make_expert
+
+    if _ENV is None or _ENV.name != task or _ENV.config != {**_ENV.config, **options}:
+        _ENV = make(task, **options)
+    env = _ENV
+    expert = make_expert(env, seed)
+    obs, infos = env.reset(seed=seed)
+    expert.reset(env)
+    keys = episode_keys(obs, env.con_view)
+    columns: dict[str, list] = {k: [] for k in keys.values()}
+    columns.update({f"{a}/action": [] for a in env.possible_agents})
+    info = infos["arm0"]
+    while env.agents:
+        actions = expert.act(env)
+        for (agent, sub), key in keys.items():
+            columns[key].append(obs[agent][sub])
+        for agent, a in actions.items():
+            columns[f"{agent}/action"].append(np.asarray(a, np.float32))
+        obs, _, _, _, infos = env.step(actions)
+        info = infos["arm0"]
+    return seed, info, {k: np.stack(v) for k, v in columns.items()}
+
+
+def _run_star(args):
+    return run_episode(*args)
+
+
+def store_attrs(task: str, options: dict, seed: int) -> tuple[dict, dict]:
+    """(schema, attrs) of a new store, from one env built with ``options``."""
+    from sheafpolicy.envs import make
+
+    env = make(task, **options)
+    obs, _ = env.reset(seed=seed)
+    schema = {}
+    for (agent, sub), key in episode_keys(obs, env.con_view).items():
+        schema[key] = (obs[agent][sub].shape, obs[agent][sub].dtype.str)
+    for agent in env.possible_agents:
+        schema[f"{agent}/action"] = (env.action_space(agent).shape, "<f4")
+    attrs = {
+        "task": task,
+        "options": env.config,
+        "agents": list(env.possible_agents),
+        "edges": env.graph().edges.T.tolist(),
+        "con_view": env.con_view,
+        "control_hz": env.control_hz,
+        "obs_shapes": {a: {sub: list(v.shape) for sub, v in obs[a].items()} for a in env.possible_agents},
+        "action_dims": {a: int(env.action_space(a).shape[0]) for a in env.possible_agents},
+        "seed": seed,
+        "next_seed": seed,
+        "episode_seeds": [],
+        "expert": {"attempts": 0, "successes": 0, "success_rate": None, "metrics": {}},
+    }
+    env.close()
+    return schema, attrs
+
+
+def _summarise(stats: dict, info: dict) -> dict:
+    """Fold one episode's final metrics into the running expert statistics (means over attempts)."""
+    n = stats["attempts"] + 1
+    means = dict(stats.get("metrics", {}))
+    values = {k: float(v) for k, v in info.items() if isinstance(v, (bool, int, float, np.floating, np.bool_))}
+    values.update({f"{k}={v}": 1.0 for k, v in info.items() if isinstance(v, str)})
+    for k in set(means) | set(values):
+        means[k] = means.get(k, 0.0) + (values.get(k, 0.0) - means.get(k, 0.0)) / n
+    successes = stats["successes"] + int(bool(info.get("success", False)))
+    return {"attempts": n, "successes": successes, "success_rate": successes / n, "metrics": means}
+
+
+def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: int = 0, resume: bool = False,
+            keep_failures: bool = False, options: dict | None = None, progress: bool = True) -> ReplayBuffer:
+    """Write ``episodes`` expert demonstrations of ``task`` to the store ``out`` (see the module doc)."""
+    from tqdm import tqdm
+
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    options = dict(options or {})
+    out = Path(out)
+    if resume and out.exists():
+        buf = ReplayBuffer.open(out, mode="a")
+        attrs = buf.attrs
+        if attrs.get("task") != task:
+            raise ValueError(f"{out} holds task {attrs.get('task')!r}, not {task!r}")
+        stored = attrs["options"]
+        clash = {k: (stored.get(k), v) for k, v in options.items() if stored.get(k) != v}
+        if clash:
+            raise ValueError(f"{out} was collected with other options (stored, given): {clash}")
+        options = stored
+        buf.trim()
+    else:
+        schema, attrs = store_attrs(task, options, seed)
+        buf = ReplayBuffer.create(out, schema, attrs)
+        options = attrs["options"]
+    attrs = buf.attrs
+    stats, seeds, next_seed = attrs["expert"], list(attrs["episode_seeds"]), int(attrs["next_seed"])
+    bar = tqdm(total=episodes, initial=min(buf.n_episodes, episodes), desc=f"collect {task}", disable=not progress)
+    ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
+    pool = ctx.Pool(workers) if workers > 1 else None
+    try:
+        while buf.n_episodes < episodes:
+            batch = [(task, options, s) for s in range(next_seed, next_seed + max(workers, episodes - buf.n_episodes))]
+            results = pool.imap(_run_star, batch) if pool else map(_run_star, batch)
+            for ep_seed, info, columns in results:
+                next_seed = ep_seed + 1
+                stats = _summarise(stats, info)
+                if info.get("success", False) or keep_failures:
+                    buf.append_episode(columns)
+                    seeds.append(ep_seed)
+                    bar.update(1)
+                buf.update_attrs(expert=stats, episode_seeds=seeds, next_seed=next_seed)
+                if buf.n_episodes >= episodes:
+                    break
+            if stats["attempts"] >= 20 and stats["successes"] == 0 and not keep_failures:
+                raise RuntimeError(f"the {task} expert failed {stats['attempts']} attempts in a row; "
+                                   "check the task options (or pass --keep-failures)")
+    finally:
+        if pool:
+            pool.terminate()
+        bar.close()
+    return buf
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="sheafpolicy collect", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True)
+    parser.add_argument("--episodes", type=int, required=True)
+    parser.add_argument("--out", required=True, help="path of the .zarr store")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="continue an existing store")
+    parser.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args, rest = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        options = parse_task_options(rest)
+        buf = collect(args.task, args.episodes, args.out, args.workers, args.seed, args.resume,
+                      args.keep_failures, options, progress=not args.quiet)
+    except ValueError as err:
+        print(f"sheafpolicy collect: error: {err}", file=sys.stderr)
+        return 2
+    stats = buf.attrs["expert"]
+    print(f"{args.out}: {buf.n_episodes} episodes, {buf.n_steps} steps; expert success "
+          f"{stats['successes']}/{stats['attempts']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""Replay buffer, sequence sampler and ``collect`` (fast)."""
+
+import numpy as np
+import pytest
+import torch
+import zarr
+
+from sheafpolicy.data import ReplayBuffer, SequenceDataset
+from sheafpolicy.data.collect import collect, main, parse_task_options
+
+SCHEMA = {"arm0/ego/eef": ((2,), "<f4"), "con/state": ((3,), "<f4"), "arm0/action": ((2,), "<f4"),
+          "arm0/ego/wrist_rgb": ((4, 4, 3), "|u1")}
+
+
+def _episode(length, start):
+    t = np.arange(start, start + length, dtype=np.float32)
+    return {"arm0/ego/eef": np.stack([t, -t], 1), "con/state": np.stack([t, t, t], 1),
+            "arm0/action": np.stack([t, 2 * t], 1),
+            "arm0/ego/wrist_rgb": np.broadcast_to(t[:, None, None, None] % 256, (length, 4, 4, 3)).astype(np.uint8)}
+
+
+@pytest.fixture
+def store(tmp_path):
+    buf = ReplayBuffer.create(tmp_path / "s.zarr", SCHEMA, {"agents": ["arm0"], "task": "toy"})
+    buf.append_episode(_episode(5, 0))
+    buf.append_episode(_episode(3, 100))
+    return tmp_path / "s.zarr"
+
+
+def test_round_trip(store):
+    buf = ReplayBuffer.open(store)
+    assert buf.n_episodes == 2 and buf.n_steps == 8
+    np.testing.assert_array_equal(buf.episode_ends, [5, 8])
+    for i, (length, start) in enumerate([(5, 0), (3, 100)]):
+        for k, v in _episode(length, start).items():
+            np.testing.assert_array_equal(buf.episode(i)[k], v)
+    assert buf.attrs["task"] == "toy"
+
+
+def test_sequence_windows_pad_with_edge_frames(store):
+    ds = SequenceDataset(store, horizon=4, n_obs_steps=2, n_action_steps=2)
+    # episode of 5: starts -1..2 (4 windows); episode of 3: one window start -1..0 (2 windows)
+    assert len(ds) == 4 + 2
+    first = ds[0]
+    np.testing.assert_array_equal(first["obs"]["arm0"]["ego/eef"][:, 0].numpy(), [0, 0])  # padded start
+    np.testing.assert_array_equal(first["action"]["arm0"][:, 0].numpy(), [0, 0, 1, 2])
+    last = ds[len(ds) - 1]
+    np.testing.assert_array_equal(last["action"]["arm0"][:, 0].numpy(), [100, 101, 102, 102])  # padded end
+    assert first["obs"]["arm0"]["con/state"].dtype == torch.float32
+    assert first["obs"]["arm0"]["ego/wrist_rgb"].dtype == torch.uint8
+    assert first["obs"]["arm0"]["ego/wrist_rgb"].shape == (2, 4, 4, 3)
+    norm = ds.normalizer_data()
+    assert norm["obs"]["arm0"]["ego/eef"].shape == (8, 2) and norm["action"]["arm0"].shape == (8, 2)
+    assert ds.meta()["agents"] == ["arm0"]
+
+
+def test_bad_window_arguments(store):
+    with pytest.raises(ValueError, match="n_obs_steps"):
+        SequenceDataset(store, horizon=4, n_obs_steps=3, n_action_steps=3)
+    with pytest.raises(ValueError, match="agents"):
+        SequenceDataset(store, horizon=4, n_obs_steps=2, n_action_steps=2, agents=["arm7"])
+
+
+def test_truncated_store_fails_clearly(store):
+    zarr.open_group(str(store), mode="a")["data/con/state"].resize((6, 3))
+    with pytest.raises(ValueError, match="truncated"):
+        ReplayBuffer.open(store)
+
+
+def test_hand_edited_stores_fail_clearly(store, tmp_path):
+    g = zarr.open_group(str(store), mode="a")
+    g["meta/episode_ends"][:] = [5, 4]
+    with pytest.raises(ValueError, match="increasing"):
+        ReplayBuffer.open(store)
+    g["meta/episode_ends"][:] = [5, 8]
+    g.create_array("data/arm0/extra", shape=(8,), dtype="f4")
+    with pytest.raises(ValueError, match="not in the schema"):
+        ReplayBuffer.open(store)
+    with pytest.raises(ValueError, match="no replay buffer"):
+        ReplayBuffer.open(tmp_path / "missing.zarr")
+    zarr.open_group(str(tmp_path / "plain.zarr"), mode="w")
+    with pytest.raises(ValueError, match="not a sheafpolicy replay buffer"):
+        ReplayBuffer.open(tmp_path / "plain.zarr")
+
+
+def test_interrupted_append_keeps_complete_episodes(store):
+    g = zarr.open_group(str(store), mode="a")
+    for k, v in _episode(4, 200).items():  # data written, episode end never committed
+        g[f"data/{k}"].append(v)
+    buf = ReplayBuffer.open(store, mode="a")
+    assert buf.n_episodes == 2 and buf.n_steps == 8
+    buf.append_episode(_episode(2, 300))  # trims the unfinished one first
+    buf = ReplayBuffer.open(store)
+    np.testing.assert_array_equal(buf.episode_ends, [5, 8, 10])
+    np.testing.assert_array_equal(buf.episode(2)["con/state"][:, 0], [300, 301])
+
+
+def test_collect_writes_the_layout_and_resumes(tmp_path):
+    out = tmp_path / "p.zarr"
+    buf = collect("pusht2", 2, out, progress=False, options={"friction": "asymmetric"})
+    assert buf.n_episodes == 2
+    attrs = buf.attrs
+    assert attrs["options"]["friction"] == "asymmetric" and attrs["edges"] == [[0, 1]]
+    assert set(buf.keys) == {"arm0/ego/eef", "arm1/ego/eef", "con/state", "arm0/action", "arm1/action"}
+    assert attrs["expert"]["attempts"] >= 2 and attrs["obs_shapes"]["arm0"]["con/state"] == [8]
+    first = buf.episode(0)
+    buf = collect("pusht2", 3, out, resume=True, progress=False)
+    assert buf.n_episodes == 3 and len(buf.attrs["episode_seeds"]) == 3
+    np.testing.assert_array_equal(buf.episode(0)["con/state"], first["con/state"])
+    with pytest.raises(ValueError, match="other options"):
+        collect("pusht2", 4, out, resume=True, progress=False, options={"friction": "symmetric"})
+    with pytest.raises(ValueError, match="exists"):
+        collect("pusht2", 1, out, progress=False)
+    ds = SequenceDataset(out, horizon=16, n_obs_steps=2, n_action_steps=8)
+    assert set(ds[0]["obs"]["arm1"]) == {"ego/eef", "con/state"}
+
+
+def test_collect_cli(tmp_path, capsys):
+    assert main(["--task", "pusht2", "--episodes", "1", "--out", str(tmp_path / "c.zarr"), "--quiet",
+                 "--max-steps", "100"]) == 0
+    assert "1 episodes" in capsys.readouterr().out
+    assert main(["--task", "pusht2", "--episodes", "1", "--out", str(tmp_path / "d.zarr"), "--quiet",
+                 "--bogus", "1"]) == 2
+    assert parse_task_options(["--n-arms", "4", "--friction", "asymmetric", "--x", "0.5"]) == {
+        "n_arms": 4, "friction": "asymmetric", "x": 0.5}

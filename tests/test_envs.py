@@ -1,0 +1,132 @@
+"""Scenes, the PettingZoo API, seeds and the pusht2 task (fast)."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from sheafpolicy.envs import Scene, SceneSpec, make, make_expert, ring_bases
+from sheafpolicy.envs.arm import ArmGeometry
+from sheafpolicy.envs.base import Field, express
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 8])
+def test_scene_builds_and_ik_reaches(n):
+    scene = Scene(SceneSpec(bases=ring_bases(n, 0.5)))
+    assert scene.n_arms == n
+    targets = []
+    for i in range(n):
+        x, y, _ = scene.base_pose[i]
+        targets.append(np.array([0.45 * x, 0.45 * y, 0.05]))
+        scene.set_arm(i, targets[-1], -np.pi / 2)
+    mujoco.mj_forward(scene.model, scene.data)
+    np.testing.assert_allclose(scene.tips(), np.array(targets), atol=1e-4)
+    assert scene.arm_contacts() == []
+
+
+def test_ik_inverts_forward_kinematics():
+    geom = ArmGeometry()
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        target = np.array([rng.uniform(0.15, 0.5), rng.uniform(-0.3, 0.3), rng.uniform(0.0, 0.2)])
+        phi = rng.uniform(-np.pi / 2, 0.0)
+        q = geom.inverse_kinematics(target, phi)
+        np.testing.assert_allclose(geom.forward_kinematics(q), target, atol=1e-9)
+        assert abs(-(q[1] + q[2] + q[3]) - phi) < 1e-9
+
+
+def test_arm_arm_contact_is_detected():
+    scene = Scene(SceneSpec(bases=[(-0.3, 0.0, 0.0), (0.3, 0.0, np.pi)]))
+    for i in range(2):
+        scene.set_arm(i, np.array([0.0, 0.0, 0.05]), -np.pi / 2)  # both tips at one point
+    mujoco.mj_forward(scene.model, scene.data)
+    assert scene.arm_contacts() == [(0, 1)]
+    assert scene.any_arm_contact()
+
+
+def test_local_frame_expression():
+    fields = [Field("point2", np.array([1.0, 0.0])), Field("yaw", 0.5), Field("scalar", 2.0)]
+    v = express(fields, (1.0, 0.0, np.pi / 2))
+    np.testing.assert_allclose(v, [0.0, 0.0, np.cos(0.5 - np.pi / 2), np.sin(0.5 - np.pi / 2), 2.0], atol=1e-7)
+
+
+def test_pusht2_api_spaces_and_seeds():
+    env = make("pusht2")
+    assert env.possible_agents == ["arm0", "arm1"]
+    obs, infos = env.reset(seed=3)
+    for agent in env.possible_agents:
+        assert env.observation_space(agent).contains(obs[agent])
+        assert env.action_space(agent).shape == (2,)
+    state_a = env.state()
+    actions = {a: np.array([0.3, 0.5], np.float32) for a in env.agents}
+    first = env.step(actions)[0]
+    env.reset(seed=3)
+    np.testing.assert_array_equal(env.state(), state_a)
+    np.testing.assert_array_equal(env.step(actions)[0]["arm1"]["con/state"], first["arm1"]["con/state"])
+    assert not np.array_equal(env.reset(seed=4)[0]["arm0"]["con/state"], state_a[-8:])
+
+
+def test_pusht2_bad_options_are_named():
+    with pytest.raises(ValueError, match="friction"):
+        make("pusht2", friction="sticky")
+    with pytest.raises(ValueError, match="obs_mode"):
+        make("pusht2", obs_mode="depth")
+    with pytest.raises(ValueError, match="local"):
+        make("pusht2", con_noise=0.1)
+    with pytest.raises(ValueError, match="unknown task"):
+        make("juggle")
+    env = make("pusht2")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step({"arm0": np.zeros(3), "arm1": np.zeros(2)})
+
+
+def test_pusht2_local_view_is_in_the_agent_frame_with_noise():
+    env = make("pusht2", con_view="local", con_noise=0.01, seed=0)
+    obs, _ = env.reset(seed=1)
+    clean = make("pusht2", con_view="local")
+    clean_obs, _ = clean.reset(seed=1)
+    # arm frames differ, so the same T pose reads differently for the two arms
+    assert not np.allclose(clean_obs["arm0"]["con/state"], clean_obs["arm1"]["con/state"])
+    diff = obs["arm0"]["con/state"] - clean_obs["arm0"]["con/state"]
+    assert 0 < np.abs(diff).max() < 0.1
+
+
+@pytest.mark.parametrize("friction", ["symmetric", "asymmetric"])
+def test_pusht2_expert_succeeds_on_a_seeded_sample(friction):
+    env = make("pusht2", friction=friction)
+    for seed in range(4):
+        expert = make_expert(env, seed)
+        env.reset(seed=seed)
+        expert.reset(env)
+        while env.agents:
+            _, _, _, _, infos = env.step(expert.act(env))
+        m = infos["arm0"]
+        assert m["success"], (seed, m)
+        assert m["pos_err"] <= 0.015 and m["max_yaw_err"] <= np.deg2rad(15) and not m["arm_collision"]
+
+
+def test_pusht2_idle_arms_fail_and_coverage_is_full_at_goal():
+    env = make("pusht2", max_steps=5)
+    env.reset(seed=0)
+    while env.agents:
+        _, _, term, trunc, infos = env.step({a: np.zeros(2) for a in env.agents})
+    assert trunc["arm0"] and not term["arm0"] and not infos["arm0"]["success"]
+    env.reset(seed=0)
+    d = env.scene.data
+    d.qpos[env.t_qadr: env.t_qadr + 2] = env.goal
+    mujoco.mj_forward(env.scene.model, d)
+    env.update_metrics()
+    assert env.coverage() == pytest.approx(1.0) and env.is_done()
+
+
+def test_rgb_observations_and_video(tmp_path):
+    from sheafpolicy.envs import record_episode
+
+    env = make("pusht2", obs_mode="both", image_size=32, max_steps=3)
+    obs, _ = env.reset(seed=0)
+    for agent in env.possible_agents:
+        assert obs[agent]["ego/wrist_rgb"].shape == (32, 32, 3)
+        assert obs[agent]["con/camera_rgb"].dtype == np.uint8
+        assert obs[agent]["ego/wrist_rgb"].std() > 0  # not a blank frame
+    info = record_episode(env, lambda o: {a: np.zeros(2) for a in o}, tmp_path / "ep.gif", seed=0)
+    assert (tmp_path / "ep.gif").stat().st_size > 0 and "pos_err" in info
