@@ -15,6 +15,12 @@ __version__ = "0.1.0"
 #: public name -> the module that defines it (imported on first access)
 _LAZY = {
     "SheafDiffusionConv": "sheafpolicy.sheaf.conv",
+    "ConditionalUnet1D": "sheafpolicy.nn.unet",
+    "EMA": "sheafpolicy.nn.ema",
+    "PolicyConfig": "sheafpolicy.policy.config",
+    "METHODS": "sheafpolicy.policy.config",
+    "LatentToMPolicy": "sheafpolicy.policy.policy",
+    "AgentPolicy": "sheafpolicy.policy.agent",
 }
 
 __all__ = ["AgentGraph", "CellularSheaf", "SheafLearner", *_LAZY]

@@ -123,3 +123,13 @@ def test_collect_cli(tmp_path, capsys):
                  "--bogus", "1"]) == 2
     assert parse_task_options(["--n-arms", "4", "--friction", "asymmetric", "--x", "0.5"]) == {
         "n_arms": 4, "friction": "asymmetric", "x": 0.5}
+
+
+@pytest.mark.parametrize("task,options,action_dim", [("pour2", {"n_beans": 6}, 4), ("transport_n", {"n_arms": 3}, 3)])
+def test_collect_each_task(tmp_path, task, options, action_dim):
+    buf = collect(task, 1, tmp_path / f"{task}.zarr", progress=False, options=options, keep_failures=True)
+    agents = buf.attrs["agents"]
+    assert buf.n_episodes == 1 and agents == [f"arm{i}" for i in range(len(agents))]
+    assert all(buf.array(f"{a}/action").shape[1] == action_dim for a in agents)
+    ds = SequenceDataset(tmp_path / f"{task}.zarr", horizon=8, n_obs_steps=2, n_action_steps=4)
+    assert ds[0]["action"][agents[-1]].shape == (8, action_dim)

@@ -130,3 +130,26 @@ def test_rgb_observations_and_video(tmp_path):
         assert obs[agent]["ego/wrist_rgb"].std() > 0  # not a blank frame
     info = record_episode(env, lambda o: {a: np.zeros(2) for a in o}, tmp_path / "ep.gif", seed=0)
     assert (tmp_path / "ep.gif").stat().st_size > 0 and "pos_err" in info
+
+
+def test_local_rgb_view_uses_each_agents_own_camera():
+    env = make("pusht2", obs_mode="rgb", con_view="local", image_size=32)
+    obs, _ = env.reset(seed=0)
+    assert "con/state" not in obs["arm0"]
+    assert not np.array_equal(obs["arm0"]["con/camera_rgb"], obs["arm1"]["con/camera_rgb"])
+
+
+@pytest.mark.parametrize("dropout", [0.0, 0.999])
+def test_con_dropout_repeats_the_last_view(dropout):
+    env = make("pusht2", con_view="local", con_noise=0.01, con_dropout=dropout, seed=0)
+    obs, _ = env.reset(seed=0)
+    before = obs["arm0"]["con/state"]
+    obs = env.step({a: np.zeros(2) for a in env.agents})[0]
+    assert np.array_equal(obs["arm0"]["con/state"], before) == (dropout > 0)  # fresh noise vs stale view
+
+
+def test_spaces_are_available_before_reset():
+    env = make("pusht2")
+    assert env.agents == [] and env.observation_space("arm1")["con/state"].shape == (8,)
+    with pytest.raises(ValueError, match="unknown agent"):
+        env.action_space("arm2")

@@ -219,7 +219,7 @@ def test_config_from_yaml_toml_and_overrides(tmp_path):
         config = load_config(tmp_path / name, ["batch_size=3", "grad_clip=none", "policy.n_obs_steps=2", "method=nddp"])
         assert config.steps == 7 and config.lr == 1e-3 and config.betas == (0.9, 0.99)
         assert config.batch_size == 3 and config.grad_clip is None and config.method == "nddp"
-        assert config.policy == {"horizon": 8, "n_obs_steps": "2"}  # unchecked without a policy config class
+        assert config.policy == {"horizon": 8, "n_obs_steps": 2}  # checked against PolicyConfig
     assert load_config(None, ["lr=3e-4", "betas=0.5,0.6", "ema=false"]).betas == (0.5, 0.6)
 
 

@@ -21,7 +21,6 @@ Actions are in the same frame as the observation.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import gymnasium
@@ -116,7 +115,9 @@ class MultiArmEnv(ParallelEnv):
         self.metadata = {"name": self.name, "render_modes": ["rgb_array"], "render_fps": self.control_hz}
         self._rng = np.random.default_rng(seed)
         self._last_con: dict[int, dict[str, np.ndarray]] = {}
+        self._obs_spaces: dict[str, gymnasium.spaces.Dict] = {}
         self.t = 0
+        self._placed = False
 
     task_options: dict = {}
 
@@ -202,9 +203,12 @@ class MultiArmEnv(ParallelEnv):
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     # -- spaces ----------------------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> gymnasium.spaces.Dict:
         i = self._index(agent)
+        if agent in self._obs_spaces:
+            return self._obs_spaces[agent]
+        if not self._placed:  # before the first reset: any valid state gives the shapes
+            self._place(np.random.default_rng(0))
         spaces = {"ego/eef": gymnasium.spaces.Box(-np.inf, np.inf, (sum(f.size() for f in self.ego_state(i)),), np.float32)}
         img = gymnasium.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
         if self.obs_mode in ("rgb", "both"):
@@ -213,9 +217,9 @@ class MultiArmEnv(ParallelEnv):
         if self.obs_mode in ("state", "both"):
             size = sum(f.size() for f in self.con_fields())
             spaces["con/state"] = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float32)
-        return gymnasium.spaces.Dict(spaces)
+        self._obs_spaces[agent] = gymnasium.spaces.Dict(spaces)
+        return self._obs_spaces[agent]
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
         self._index(agent)
         return gymnasium.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
@@ -229,15 +233,19 @@ class MultiArmEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        mujoco.mj_resetData(self.scene.model, self.scene.data)
-        self.reset_task(self._rng)
-        mujoco.mj_forward(self.scene.model, self.scene.data)
+        self._place(self._rng)
         self.agents = list(self.possible_agents)
+        return self._observe(), {a: self.metrics() for a in self.agents}
+
+    def _place(self, rng: np.random.Generator) -> None:
+        mujoco.mj_resetData(self.scene.model, self.scene.data)
+        self.reset_task(rng)
+        mujoco.mj_forward(self.scene.model, self.scene.data)
         self.t = 0
         self._last_con = {}
         self.arm_collision = False
         self.update_metrics()
-        return self._observe(), {a: self.metrics() for a in self.agents}
+        self._placed = True
 
     def step(self, actions: dict):
         if not self.agents:

@@ -220,7 +220,8 @@ class Pour2Expert:
         tip = env.scene.tips()[arm]
         delta = (target_tip - tip) / MAX_STEP
         delta = delta * min(1.0, speed / max(np.linalg.norm(delta), 1e-9))
-        dtilt = np.clip((target_tilt - env.scene.tool_elevation(arm)) / MAX_TILT_STEP, -self.TILT_RATE, self.TILT_RATE)
+        dtilt = np.clip((target_tilt - env.scene.tool_elevation(arm)) / MAX_TILT_STEP,
+                        -self.TILT_RATE, self.TILT_RATE)
         return np.array([*delta, dtilt])
 
     def act(self, env: Pour2Env) -> dict[str, np.ndarray]:
@@ -229,7 +230,7 @@ class Pour2Expert:
         pot_goal = self.meet
         pot_settled = np.linalg.norm(pot - pot_goal) < 0.01
         emptied = env.in_cup <= EMPTY
-        # pourer: lip above the pot (from arm 0's base the yaw rotates the lip offset)
+        # pourer: arm 0's heading towards the pot is the cup's radial direction
         yaw0 = np.arctan2(pot[1] - env.scene.base_pose[0, 1], pot[0] - env.scene.base_pose[0, 0])
         # cup centre over the pot centre, its lowest corner CLEARANCE above the rim
         c, s_ = abs(np.cos(tilt)), abs(np.sin(tilt))

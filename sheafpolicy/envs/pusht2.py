@@ -200,11 +200,11 @@ class PushT2Expert:
 
     The push axis ``d`` is the T's local +-y axis closest to "away from the arms" (the goal
     lies within ``HEADING_SPREAD`` of it by construction); :data:`_CONTACT_LINES` gives two
-    lines parallel to ``d`` that meet the bar's flat faces, normal to ``d``.  A ray along each line finds the
-    contact point ``q_k``; the arm on the left of ``d`` takes the left line.  Each arm goes
-    ``STAGE`` behind its point, slides in, and once both touch both push along ``d`` turned
-    by ``atan2(K_LAT * lateral_error, along_error)`` (at most ``MAX_DEVIATION``).  Speed falls with the distance to the goal and
-    arm k's speed is scaled by ``1 + K_YAW * yaw_err * sign(l_k)``, where ``l_k`` is its
+    lines parallel to ``d`` that meet the bar's flat faces, normal to ``d``.  A ray along
+    each line finds the contact point ``q_k``; the arm on the left of ``d`` takes the left
+    line.  Each arm goes ``STAGE`` behind its point, slides in, and once both touch both
+    push along ``d`` turned by ``atan2(K_LAT * lateral_error, along_error)`` (at most
+    ``MAX_DEVIATION``).  Speed falls with the distance to the goal and arm k's speed is scaled by ``1 + K_YAW * yaw_err * sign(l_k)``, where ``l_k`` is its
     lateral position: a push left of the centre of mass turns the T clockwise.  The phase
     (approach / slide in / push / done) is a function of the current state only.
     """
@@ -235,7 +235,6 @@ class PushT2Expert:
         centre, yaw = env.t_pose()
         to_goal = env.goal - centre
         dist = float(np.linalg.norm(to_goal))
-        u = to_goal / max(dist, 1e-6)
         d = push_axis(yaw, AWAY_FROM_ARMS)
         n = np.array([-d[1], d[0]])
         # the push direction: steer the lateral error out (gain K_LAT), within MAX_DEVIATION of d

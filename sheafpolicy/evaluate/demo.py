@@ -16,6 +16,7 @@ import dataclasses
 import json
 import multiprocessing
 import sys
+import textwrap
 import time
 from pathlib import Path
 
@@ -41,10 +42,10 @@ DESCRIPTIONS = {
 
 @dataclasses.dataclass(frozen=True)
 class DemoBudget:
-    """Sizes of the demo; the defaults finish in about 6 minutes on 2 CPU cores."""
+    """Sizes of the demo; the defaults take about 8 minutes on 2 CPU cores shared with other jobs."""
 
     collect_episodes: int = 40
-    train_steps: int = 500
+    train_steps: int = 400
     batch_size: int = 64
     eval_episodes: int = 10
     seed: int = 0
@@ -138,7 +139,7 @@ def _print_report(out, budget, summaries, timings, figure, video) -> None:
     print("than 15 degrees on the way, and the arms never collided.")
     print()
     for m in METHODS:
-        print(f"  {m:<10} {DESCRIPTIONS[m]}")
+        print(textwrap.fill(DESCRIPTIONS[m], width=100, initial_indent=f"  {m:<11}", subsequent_indent=" " * 13))
     print()
     print(summary_table(summaries))
     print()

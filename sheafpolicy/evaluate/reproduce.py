@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
 from sheafpolicy.evaluate.plots import plot_success_vs_severity
 from sheafpolicy.evaluate.report import format_table, summarize, write_csv
@@ -105,7 +106,8 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     if not data.exists():
         print(f"collecting {args.collect_episodes} expert episodes of {args.task} -> {data}")
         collect(args.task, args.collect_episodes, data, workers=args.workers, seed=0, options={"obs_mode": args.obs_mode})
-    conditions = CONDITIONS.get(args.task, {"nominal": {}})
+    env_options = parse_env_options(args.env_option)
+    conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
     results: dict[str, dict[int, dict[str, Any]]] = {}
     for method in args.methods:
         for seed in range(args.seeds):
@@ -125,7 +127,9 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
                 for sweep, (_, points) in SWEEPS.items():
                     for severity, spec in points:
                         print(f"   evaluate {sweep} {severity}: {spec}")
-                        entry["eval"][f"{sweep}_{severity}"] = _evaluate(run_dir, f"{sweep}_{severity}", args.episodes, args.workers, faults=spec)
+                        entry["eval"][f"{sweep}_{severity}"] = _evaluate(
+                            run_dir, f"{sweep}_{severity}", args.episodes, args.workers, faults=spec, env_overrides=env_options
+                        )
             results.setdefault(method, {})[seed] = entry
     _write_results(out, args, results, conditions)
     return results
@@ -174,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=None, help="a config file shared by every run")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--robustness", action="store_true", help="also run the fault sweeps")
+    parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="env option for every evaluation (e.g. max_steps=60)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
     args = parser.parse_args(argv)
     args.argv = argv
@@ -188,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, TypeError, FileNotFoundError) as exc:
         print(f"sheafpolicy reproduce: error: {exc}", file=sys.stderr)
         return 2
-    print(f"done in {(time.perf_counter() - started) / 3600:.2f} h")
+    print(f"done in {(time.perf_counter() - started) / 60:.1f} min")
     return 0
 
 

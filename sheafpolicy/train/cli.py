@@ -38,8 +38,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def prepare_run(args: argparse.Namespace) -> TrainConfig:
     """The run's config from the flags, the config file and the overrides (or the saved one on --resume)."""
-    from sheafpolicy.policy import PolicyConfig
-
     flags = {k: getattr(args, k) for k in ("task", "method", "data") if getattr(args, k) is not None}
     if args.resume:
         saved = Path(args.out) / "config.json"
@@ -51,11 +49,11 @@ def prepare_run(args: argparse.Namespace) -> TrainConfig:
                 raise ValueError(f"--resume: --{key} {value} differs from the run's {base.get(key)!r}")
         if args.config:
             raise ValueError("--resume uses the run's saved config; drop --config")
-        return load_config(None, args.overrides, base=base, policy_config_cls=PolicyConfig)
+        return load_config(None, args.overrides, base=base)
     missing = [k for k in ("task", "method", "data") if k not in flags]
     if missing:
         raise ValueError(f"missing --{', --'.join(missing)}")
-    config = load_config(args.config, args.overrides, base=flags, policy_config_cls=PolicyConfig)
+    config = load_config(args.config, args.overrides, base=flags)
     if config.task != args.task or config.method != args.method or config.data != args.data:
         raise ValueError("--task/--method/--data conflict with the config file or overrides; give them once")
     return config

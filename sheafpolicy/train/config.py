@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import yaml
 
-from sheafpolicy.policy.config import METHODS
+from sheafpolicy.policy.config import METHODS, PolicyConfig
 
 __all__ = [
     "TrainConfig",
@@ -318,8 +318,10 @@ def load_config(
 ) -> TrainConfig:
     """Defaults <- ``base`` <- the file at ``path`` <- ``key=value`` overrides.
 
-    With ``policy_config_cls`` the ``policy`` section is checked against that dataclass too.
+    The ``policy`` section is checked against ``policy_config_cls`` (default: the policy
+    layer's ``PolicyConfig``).
     """
+    policy_config_cls = policy_config_cls or PolicyConfig
     data = dict(base or {})
     if path is not None:
         data = _merge(data, _read_file(path))
@@ -327,12 +329,8 @@ def load_config(
     text = parse_overrides(overrides or [])
     policy_text = text.pop("policy", {})
     data = _merge(data, check_mapping(TrainConfig, text, where="override", from_text=True))
-    policy = dict(data.get("policy", {}))
-    if policy_config_cls is not None:
-        policy = check_mapping(policy_config_cls, policy, where="config.policy")
-        policy.update(check_mapping(policy_config_cls, policy_text, where="override policy", from_text=True))
-    else:
-        policy.update(policy_text)
+    policy = check_mapping(policy_config_cls, dict(data.get("policy", {})), where="config.policy")
+    policy.update(check_mapping(policy_config_cls, policy_text, where="override policy", from_text=True))
     data["policy"] = policy
     return TrainConfig(**data)
 

@@ -1,0 +1,34 @@
+"""`sheafpolicy reproduce` on a tiny budget: tables written, reruns resume instead of redoing."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sheafpolicy.evaluate.reproduce import main as reproduce_main
+
+
+def test_reproduce_is_resumable_per_method_and_seed(tmp_path):
+    out = tmp_path / "rep"
+    argv = ["--task", "pusht2", "--out", str(out), "--methods", "nddp", "latenttom_sl", "--seeds", "2",
+            "--episodes", "2", "--collect-episodes", "3", "--steps", "2", "--workers", "1", "--env-option", "max_steps=4",
+            "batch_size=4", "policy.down_dims=8,16", "policy.num_inference_steps=2", "progress=false"]
+    assert reproduce_main(argv) == 0
+    first = json.loads((out / "results.json").read_text())["results"]
+    assert set(first) == {"nddp", "latenttom_sl"} and set(first["nddp"]) == {"0", "1"}
+    assert set(first["nddp"]["0"]["eval"]) == {"nominal", "asymmetric_friction"}
+    assert "## asymmetric_friction" in (out / "results.md").read_text()
+    checkpoint = out / "nddp" / "seed_1" / "checkpoints" / "step_00000002" / "manifest.json"
+    stamp = checkpoint.stat().st_mtime_ns
+    summary = out / "latenttom_sl" / "seed_0" / "eval" / "nominal" / "summary.json"
+    summary.unlink()  # as if interrupted during that evaluation
+    assert reproduce_main(argv) == 0
+    assert checkpoint.stat().st_mtime_ns == stamp  # finished training is not redone
+    assert summary.is_file()
+    assert json.loads((out / "results.json").read_text())["results"] == first  # seeded: the redone eval agrees
+
+
+def test_reproduce_rejects_bad_budgets(capsys):
+    assert reproduce_main(["--task", "pusht2", "--seeds", "0"]) == 2
+    assert "--seeds must be >= 1" in capsys.readouterr().err
