@@ -51,7 +51,7 @@ class SheafDiffusionConv(MessagePassing):
         h = self.channel_mix(torch.einsum("ij,njc->nic", self.stalk_mix, x))
         root = None
         if self.normalize:
-            root = inverse_sqrt_blocks(degree_blocks(sheaf.edges, (f_u, f_v), sheaf.num_nodes, self.stalk_dim, x))
+            root = inverse_sqrt_blocks(degree_blocks(sheaf.edges, torch.stack([f_u, f_v]), sheaf.num_nodes, self.stalk_dim, x))
             h = root @ h
         # directed edges s -> t: both directions of each canonical edge, with the maps of each end
         src = torch.cat([sheaf.edges[0], sheaf.edges[1]])

@@ -1,8 +1,9 @@
 r"""Restriction maps :math:`\mathcal{F}_{u \trianglelefteq e}: \mathcal{F}(u) \to \mathcal{F}(e)`.
 
-Every parametrisation returns the pair ``(F_u, F_v)`` of padded maps, each
-``[E, D_e, D]``, for the canonical edges ``e = (u, v)``: ``F_u[e]`` maps ``x_u`` into edge
-``e``'s stalk, ``F_v[e]`` maps ``x_v``. Entries outside ``d_e x d_u`` are zero.
+Every parametrisation returns the stacked padded maps ``[2, E, D_e, D]`` for the canonical
+edges ``e = (u, v)``: ``maps[0, e] = F_u[e]`` maps ``x_u`` into edge ``e``'s stalk,
+``maps[1, e] = F_v[e]`` maps ``x_v``. Entries outside ``d_e x d_u`` are zero. One stacked
+tensor (not a pair) lets the operators treat both ends in a single product.
 :class:`IdentityMaps` returns ``None``: the operators then skip the products.
 
 Kinds:
@@ -46,7 +47,7 @@ def _side_masks(layout: StalkLayout, edges: Tensor) -> Tensor:
 
 
 class RestrictionMaps(nn.Module):
-    """Base class: ``forward() -> (F_u, F_v)`` padded ``[E, D_e, D]`` each, or ``None`` for identity."""
+    """Base class: ``forward() -> [2, E, D_e, D]`` (``F_u`` then ``F_v``), or ``None`` for identity."""
 
     kind: str = "fixed"
 
@@ -92,9 +93,8 @@ class DiagonalMaps(RestrictionMaps):
             weights = weights + 0.5 * torch.randn_like(weights)
         self.weights = nn.Parameter(weights)
 
-    def forward(self) -> tuple[Tensor, Tensor]:
-        maps = self.masked(diagonal_maps(self.weights, self.edge_dim, self.node_dim))
-        return maps[0], maps[1]
+    def forward(self) -> Tensor:
+        return self.masked(diagonal_maps(self.weights, self.edge_dim, self.node_dim))
 
 
 class OrthogonalMaps(RestrictionMaps):
@@ -119,10 +119,9 @@ class OrthogonalMaps(RestrictionMaps):
         block = None if layout.uniform else node[..., :, None] & node[..., None, :]
         self.register_buffer("block", block, persistent=False)
 
-    def forward(self) -> tuple[Tensor, Tensor]:
+    def forward(self) -> Tensor:
         generators = self.generators if self.block is None else self.generators * self.block
-        maps = self.masked(orthogonal_maps(generators, self.edge_dim))
-        return maps[0], maps[1]
+        return self.masked(orthogonal_maps(generators, self.edge_dim))
 
 
 class GeneralMaps(RestrictionMaps):
@@ -136,9 +135,8 @@ class GeneralMaps(RestrictionMaps):
             matrices = torch.randn(shape) / self.node_dim**0.5
         self.matrices = nn.Parameter(matrices)
 
-    def forward(self) -> tuple[Tensor, Tensor]:
-        maps = self.masked(self.matrices)
-        return maps[0], maps[1]
+    def forward(self) -> Tensor:
+        return self.masked(self.matrices)
 
 
 class FixedMaps(RestrictionMaps):
@@ -149,19 +147,16 @@ class FixedMaps(RestrictionMaps):
         super().__init__(layout, edges)
         if len(maps) != 2:
             raise ValueError("CellularSheaf: fixed maps must be a pair (F_u, F_v)")
-        sides = [self._padded(layout, edges, side, maps[side]) for side in (0, 1)]
-        self.anchor = self.anchor.to(sides[0])
-        if any(s.requires_grad for s in sides):
-            self.maps = sides  # computed maps (e.g. from a SheafLearner): keep the autograd graph
+        stacked = torch.stack([self._padded(layout, edges, side, maps[side]) for side in (0, 1)])
+        self.anchor = self.anchor.to(stacked)
+        if stacked.requires_grad:
+            self.computed = stacked  # computed maps (e.g. from a SheafLearner): keep the autograd graph
         else:
-            self.register_buffer("maps_u", sides[0])
-            self.register_buffer("maps_v", sides[1])
-            self.maps = None
+            self.computed = None
+            self.register_buffer("fixed", stacked)
 
-    def forward(self) -> tuple[Tensor, Tensor]:
-        if self.maps is not None:
-            return self.maps[0], self.maps[1]
-        return self.maps_u, self.maps_v
+    def forward(self) -> Tensor:
+        return self.fixed if self.computed is None else self.computed
 
     @staticmethod
     def _padded(layout: StalkLayout, edges: Tensor, side: int, value) -> Tensor:

@@ -42,11 +42,12 @@ def block_coo(
     return torch.sparse_coo_tensor(index, blocks[keep], shape, check_invariants=False).coalesce()
 
 
-def _maps_or_eye(maps: tuple[Tensor, Tensor] | None, layout: StalkLayout, num_edges: int, like: Tensor):
+def _maps_or_eye(maps: Tensor | None, layout: StalkLayout, num_edges: int, like: Tensor) -> Tensor:
+    """Stacked maps ``[2, E, D_e, D]``, identities when ``maps`` is ``None``."""
     if maps is not None:
         return maps
     eye = torch.eye(layout.max_edge_dim, layout.max_node_dim, dtype=like.dtype, device=like.device)
-    return eye.expand(num_edges, -1, -1), eye.expand(num_edges, -1, -1)
+    return eye.expand(2, num_edges, -1, -1)
 
 
 def coboundary_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor) -> Tensor:

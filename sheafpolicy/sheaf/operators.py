@@ -1,6 +1,6 @@
 r"""Matrix-free sheaf operators on padded cochains (gather + batched mat-vec + scatter).
 
-With canonical edges ``e = (u, v)`` and padded maps ``F_u, F_v: [E, D_e, D]``
+With canonical edges ``e = (u, v)`` and stacked padded maps ``F = [F_u; F_v]: [2, E, D_e, D]``
 (``None`` for identity maps):
 
 .. math::
@@ -18,42 +18,38 @@ import torch
 from torch import Tensor
 
 
-def _apply(maps: Tensor | None, x: Tensor) -> Tensor:
-    """``[E, D_e, D] x [..., E, D] -> [..., E, D_e]``."""
-    return x if maps is None else torch.einsum("eij,...ej->...ei", maps, x)
+def _ends(x: Tensor, edges: Tensor) -> Tensor:
+    """Both endpoints of every edge: ``[..., N, D] -> [..., 2, E, D]`` (tails, then heads)."""
+    return x.index_select(-2, edges.reshape(-1)).unflatten(-2, tuple(edges.shape))
 
 
-def _apply_transpose(maps: Tensor | None, y: Tensor) -> Tensor:
-    """``[E, D_e, D]^T x [..., E, D_e] -> [..., E, D]``."""
-    return y if maps is None else torch.einsum("eij,...ei->...ej", maps, y)
-
-
-def coboundary(x: Tensor, edges: Tensor, maps: tuple[Tensor, Tensor] | None) -> Tensor:
+def coboundary(x: Tensor, edges: Tensor, maps: Tensor | None) -> Tensor:
     """``δx``: ``[..., N, D] -> [..., E, D_e]``."""
-    f_u, f_v = maps if maps is not None else (None, None)
-    return _apply(f_v, x.index_select(-2, edges[1])) - _apply(f_u, x.index_select(-2, edges[0]))
+    ends = _ends(x, edges)
+    if maps is not None:
+        ends = torch.einsum("seij,...sej->...sei", maps, ends)
+    return ends[..., 1, :, :] - ends[..., 0, :, :]
 
 
-def coboundary_transpose(y: Tensor, edges: Tensor, maps: tuple[Tensor, Tensor] | None, num_nodes: int) -> Tensor:
+def coboundary_transpose(y: Tensor, edges: Tensor, maps: Tensor | None, num_nodes: int) -> Tensor:
     """``δᵀy``: ``[..., E, D_e] -> [..., N, D]``."""
-    f_u, f_v = maps if maps is not None else (None, None)
-    to_v, to_u = _apply_transpose(f_v, y), _apply_transpose(f_u, y)
-    out = y.new_zeros(*y.shape[:-2], num_nodes, to_v.shape[-1])
-    return out.index_add(-2, edges[1], to_v).index_add(-2, edges[0], -to_u)
+    signed = torch.stack([-y, y], dim=-3)  # [..., 2, E, D_e]: the tail gets -F_uᵀ y, the head F_vᵀ y
+    if maps is not None:
+        signed = torch.einsum("seij,...sei->...sej", maps, signed)
+    out = y.new_zeros(*y.shape[:-2], num_nodes, signed.shape[-1])
+    return out.index_add(-2, edges.reshape(-1), signed.flatten(-3, -2))
 
 
-def laplacian(x: Tensor, edges: Tensor, maps: tuple[Tensor, Tensor] | None) -> Tensor:
+def laplacian(x: Tensor, edges: Tensor, maps: Tensor | None) -> Tensor:
     """``Lx = δᵀδx``: ``[..., N, D] -> [..., N, D]``."""
     return coboundary_transpose(coboundary(x, edges, maps), edges, maps, x.shape[-2])
 
 
-def degree_blocks(edges: Tensor, maps: tuple[Tensor, Tensor] | None, num_nodes: int, dim: int, like: Tensor) -> Tensor:
+def degree_blocks(edges: Tensor, maps: Tensor | None, num_nodes: int, dim: int, like: Tensor) -> Tensor:
     r"""Diagonal blocks of ``L``: :math:`D_w = \sum_{e \ni w} F_{w \trianglelefteq e}^\top F_{w \trianglelefteq e}`, ``[N, D, D]``."""
     if maps is None:
         eye = torch.eye(dim, dtype=like.dtype, device=like.device)
         degree = torch.bincount(edges.reshape(-1), minlength=num_nodes).to(like.dtype)
         return degree[:, None, None] * eye
-    f_u, f_v = maps
-    out = like.new_zeros(num_nodes, dim, dim)
-    out = out.index_add(0, edges[0], f_u.transpose(-1, -2) @ f_u)
-    return out.index_add(0, edges[1], f_v.transpose(-1, -2) @ f_v)
+    grams = maps.transpose(-1, -2) @ maps  # [2, E, D, D]
+    return like.new_zeros(num_nodes, dim, dim).index_add(0, edges.reshape(-1), grams.flatten(0, 1))

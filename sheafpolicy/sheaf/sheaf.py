@@ -126,11 +126,11 @@ class CellularSheaf(nn.Module):
     def restriction_maps(self) -> tuple[Tensor, Tensor]:
         """``(F_u, F_v)``, each ``[E, d_e, d]`` (padded with zeros for heterogeneous stalks)."""
         maps = self.maps()
-        if maps is not None:
-            return maps
-        anchor = self.maps.anchor
-        eye = torch.eye(self.layout.max_edge_dim, self.layout.max_node_dim, dtype=anchor.dtype, device=anchor.device)
-        return eye.expand(self.num_edges, -1, -1), eye.expand(self.num_edges, -1, -1)
+        if maps is None:
+            anchor = self.maps.anchor
+            eye = torch.eye(self.layout.max_edge_dim, self.layout.max_node_dim, dtype=anchor.dtype, device=anchor.device)
+            maps = eye.expand(2, self.num_edges, -1, -1)
+        return maps[0], maps[1]
 
     def _padded(self, x: Tensor) -> Tensor:
         if not isinstance(x, Tensor):
@@ -212,9 +212,9 @@ class CellularSheaf(nn.Module):
         maps = self.maps()
         if maps is None:
             return 2.0 * float(self.graph.degrees().max())
-        norms = torch.stack([torch.linalg.matrix_norm(m, ord=2).square() for m in maps])  # [2, E]
-        per_node = torch.zeros(self.num_nodes, dtype=norms.dtype).index_add(0, self.edges[0], norms[0])
-        return 2.0 * float(per_node.index_add(0, self.edges[1], norms[1]).max())
+        norms = torch.linalg.matrix_norm(maps, ord=2).square()  # [2, E]
+        per_node = torch.zeros(self.num_nodes, dtype=norms.dtype).index_add(0, self.edges.reshape(-1), norms.reshape(-1))
+        return 2.0 * float(per_node.max())
 
     def stable_eta(self) -> float:
         r"""A step that provably converges: :math:`2 / (\hat\lambda + \bar\lambda)` with
