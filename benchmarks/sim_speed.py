@@ -1,6 +1,7 @@
 """Simulation speed and expert success rates; writes benchmarks/results/sim_speed.json.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/sim_speed.py [--episodes 100] [--pour-episodes 100]
+        [--pour-large-episodes 100] [--transport-episodes 100]
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--pour-episodes", type=int, default=100)
+    parser.add_argument("--pour-large-episodes", type=int, default=100, help="pour2 with 48 beans")
     parser.add_argument("--transport-episodes", type=int, default=100)
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -83,7 +85,10 @@ def main() -> None:
     for key, task, n, opts in [("pusht2", "pusht2", args.episodes, {}),
                                ("pusht2_asymmetric", "pusht2", args.episodes, {"friction": "asymmetric"}),
                                ("pour2", "pour2", args.pour_episodes, {}),
-                               ("transport_n4", "transport_n", args.transport_episodes, {"n_arms": 4})]:
+                               ("pour2_48beans", "pour2", args.pour_large_episodes, {"n_beans": 48}),
+                               ("transport_n3", "transport_n", args.transport_episodes, {"n_arms": 3}),
+                               ("transport_n4", "transport_n", args.transport_episodes, {"n_arms": 4}),
+                               ("transport_n8", "transport_n", args.transport_episodes, {"n_arms": 8})]:
         if n > 0:
             result["experts"][key] = expert_success(task, n, **opts)
             print(key, result["experts"][key], flush=True)

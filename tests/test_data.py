@@ -133,3 +133,11 @@ def test_collect_each_task(tmp_path, task, options, action_dim):
     assert all(buf.array(f"{a}/action").shape[1] == action_dim for a in agents)
     ds = SequenceDataset(tmp_path / f"{task}.zarr", horizon=8, n_obs_steps=2, n_action_steps=4)
     assert ds[0]["action"][agents[-1]].shape == (8, action_dim)
+
+
+def test_collect_with_workers_matches_one_process(tmp_path):
+    one = collect("pusht2", 3, tmp_path / "one.zarr", progress=False)
+    two = collect("pusht2", 3, tmp_path / "two.zarr", workers=2, progress=False)
+    np.testing.assert_array_equal(one.episode_ends, two.episode_ends)
+    for key in one.keys:
+        np.testing.assert_array_equal(one.array(key), two.array(key))

@@ -120,7 +120,7 @@ def test_pusht2_idle_arms_fail_and_coverage_is_full_at_goal():
 
 
 def test_rgb_observations_and_video(tmp_path):
-    from sheafpolicy.envs import record_episode
+    from sheafpolicy.envs import record_episode, save_video
 
     env = make("pusht2", obs_mode="both", image_size=32, max_steps=3)
     obs, _ = env.reset(seed=0)
@@ -130,6 +130,10 @@ def test_rgb_observations_and_video(tmp_path):
         assert obs[agent]["ego/wrist_rgb"].std() > 0  # not a blank frame
     info = record_episode(env, lambda o: {a: np.zeros(2) for a in o}, tmp_path / "ep.gif", seed=0)
     assert (tmp_path / "ep.gif").stat().st_size > 0 and "pos_err" in info
+    save_video([env.render()] * 3, tmp_path / "ep.mp4")
+    assert (tmp_path / "ep.mp4").stat().st_size > 0
+    with pytest.raises(ValueError, match="gif or .mp4"):
+        save_video([env.render()], tmp_path / "ep.avi")
 
 
 def test_local_rgb_view_uses_each_agents_own_camera():

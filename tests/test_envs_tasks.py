@@ -59,13 +59,23 @@ def test_experts_draw_both_modes():
     assert sides == {-1.0, 1.0}
 
 
-@pytest.mark.slow
-def test_pour_expert_succeeds_on_a_seeded_sample():
-    env = make("pour2")
-    for seed in range(3):
-        ex = make_expert(env, seed)
-        env.reset(seed=seed)
-        ex.reset(env)
-        while env.agents:
-            _, _, _, _, infos = env.step(ex.act(env))
-        assert infos["arm0"]["outcome"] == "FS", (seed, infos["arm0"])
+def _run_expert(env, seed):
+    expert = make_expert(env, seed)
+    env.reset(seed=seed)
+    expert.reset(env)
+    while env.agents:
+        _, _, _, _, infos = env.step(expert.act(env))
+    return infos["arm0"]
+
+
+@pytest.mark.parametrize("task,options,seeds", [
+    ("pour2", {}, range(2)),
+    ("transport_n", {"n_arms": 4}, range(3)),
+    pytest.param("pour2", {"n_beans": 48}, range(5), marks=pytest.mark.slow),
+    pytest.param("transport_n", {"n_arms": 8}, range(10), marks=pytest.mark.slow),
+])
+def test_experts_succeed_on_a_seeded_sample(task, options, seeds):
+    env = make(task, **options)
+    for seed in seeds:
+        info = _run_expert(env, seed)
+        assert info["success"], (seed, info)

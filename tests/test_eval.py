@@ -211,3 +211,16 @@ def test_worker_processes_give_the_same_rows(toy_run):
     serial = evaluate_checkpoint(toy_run, 3, faults_spec="arm0=noise:0.1", progress=False)
     parallel = evaluate_checkpoint(toy_run, 3, faults_spec="arm0=noise:0.1", workers=2, progress=False)
     assert parallel == serial
+
+
+def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
+    from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
+    from sheafpolicy.evaluate.loading import load_run
+
+    policy, env, _ = load_run(toy_run)
+    before, after = consensus_embeddings(policy, env, seed=7)
+    assert before.shape == after.shape == (5, 2, 4)  # 10 steps / 2 actions per chunk, 2 agents, con_dim 4
+    gap = lambda h: np.linalg.norm(h[:, 0] - h[:, 1], axis=-1)  # noqa: E731
+    assert np.all(gap(after) < gap(before))  # identity maps: the SL rounds shrink the disagreement
+    path = plot_consensus_pca(before, after, AGENTS, tmp_path / "pca.png")
+    assert path.stat().st_size > 0

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 
-import pytest
-
 from sheafpolicy.evaluate.reproduce import main as reproduce_main
 
 

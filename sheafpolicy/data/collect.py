@@ -51,7 +51,10 @@ def parse_task_options(rest: list[str]) -> dict:
 
 
 def episode_keys(obs: dict, con_view: str) -> dict[tuple[str, str], str]:
-    """(agent, obs subkey) -> store key; a shared ``con/`` view is stored once, from ``arm0``."""
+    """(agent, obs subkey) -> store key; a shared ``con/`` view is stored once, from ``arm0``.
+
+    ``obs`` maps agent -> observation (or observation space); only the subkeys are used.
+    """
     keys = {}
     for agent, o in obs.items():
         for sub in o:
@@ -94,14 +97,17 @@ def _run_star(args):
 
 
 def store_attrs(task: str, options: dict, seed: int) -> tuple[dict, dict]:
-    """(schema, attrs) of a new store, from one env built with ``options``."""
+    """(schema, attrs) of a new store, from the spaces of one env built with ``options``.
+
+    Nothing is rendered here: an EGL context in the parent would hang forked workers.
+    """
     from sheafpolicy.envs import make
 
     env = make(task, **options)
-    obs, _ = env.reset(seed=seed)
+    spaces = {a: env.observation_space(a) for a in env.possible_agents}
     schema = {}
-    for (agent, sub), key in episode_keys(obs, env.con_view).items():
-        schema[key] = (obs[agent][sub].shape, obs[agent][sub].dtype.str)
+    for (agent, sub), key in episode_keys(spaces, env.con_view).items():
+        schema[key] = (spaces[agent][sub].shape, np.dtype(spaces[agent][sub].dtype).str)
     for agent in env.possible_agents:
         schema[f"{agent}/action"] = (env.action_space(agent).shape, "<f4")
     attrs = {
@@ -111,7 +117,7 @@ def store_attrs(task: str, options: dict, seed: int) -> tuple[dict, dict]:
         "edges": env.graph().edges.T.tolist(),
         "con_view": env.con_view,
         "control_hz": env.control_hz,
-        "obs_shapes": {a: {sub: list(v.shape) for sub, v in obs[a].items()} for a in env.possible_agents},
+        "obs_shapes": {a: {sub: list(sp.shape) for sub, sp in spaces[a].items()} for a in env.possible_agents},
         "action_dims": {a: int(env.action_space(a).shape[0]) for a in env.possible_agents},
         "seed": seed,
         "next_seed": seed,

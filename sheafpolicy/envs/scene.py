@@ -86,7 +86,7 @@ def build_scene_xml(spec: SceneSpec) -> str:
     <geom name="table" type="box" size="{tx} {ty} 0.02" pos="0 0 -0.02" material="table"
           friction="{spec.table_friction} 0.005 0.0001" contype="{ct}" conaffinity="{ca}"/>
     <body name="table_centre" pos="0 0 0"/>
-    <camera name="top" pos="0 -0.95 1.15" xyaxes="1 0 0 0 0.77 0.64" fovy="55"/>
+    <camera name="top" pos="0 -0.62 0.75" xyaxes="1 0 0 0 0.77 0.64" fovy="60"/>
     {"".join(side_cams)}
     {arms}
     {spec.objects}

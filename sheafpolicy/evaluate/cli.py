@@ -20,7 +20,7 @@ from typing import Any
 import yaml
 
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
-from sheafpolicy.evaluate.report import format_table, summarize, write_csv
+from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import CheckpointError, atomic_write_text
 
 __all__ = ["main", "summary_table"]
@@ -37,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/eval/<faults>)")
     parser.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
+    parser.add_argument("--embeddings", action="store_true",
+                        help="also plot the agents' consensus embeddings over episode 0 (PCA, before/after SL)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
                         help="override an env option of the dataset, e.g. friction=asymmetric or max_steps=60")
     return parser
@@ -52,17 +54,10 @@ def summary_table(results: dict[str, dict[str, Any]]) -> str:
         mean, std = summary[f"{metric}_mean"], summary[f"{metric}_std"]
         return f"{100 * mean:.0f}%" if percent else f"{mean:.3f} +- {std:.3f}"
 
-    rows = [
-        ["episodes", *(s["episodes"] for s in results.values())],
-        ["success rate", *(cell(s, "success", percent=True) for s in results.values())],
-        ["final position error (m)", *(cell(s, "pos_err") for s in results.values())],
-        ["final yaw error (rad)", *(cell(s, "yaw_err") for s in results.values())],
-        ["max yaw error (rad)", *(cell(s, "max_yaw_err") for s in results.values())],
-        ["goal coverage", *(cell(s, "coverage") for s in results.values())],
-        ["arm-arm collisions", *(cell(s, "arm_collision", percent=True) for s in results.values())],
-        ["episode length (steps)", *(cell(s, "steps") for s in results.values())],
-        ["outcomes", *(", ".join(f"{k} {v}" for k, v in s["outcomes"].items()) for s in results.values())],
-    ]
+    rows = [["episodes", *(s["episodes"] for s in results.values())]]
+    for metric, (label, percent) in METRIC_LABELS.items():
+        rows.append([label, *(cell(s, metric, percent) for s in results.values())])
+    rows.append(["outcomes", *(", ".join(f"{k} {v}" for k, v in s["outcomes"].items()) for s in results.values())])
     return format_table(header, [r for r in rows if any(c != "-" for c in r[1:])])
 
 
@@ -79,6 +74,15 @@ def parse_env_options(items: list[str]) -> dict[str, Any]:
 
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "nominal"
+
+
+def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path: Path) -> Path:
+    from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
+    from sheafpolicy.evaluate.loading import load_run
+
+    policy, env, _ = load_run(args.ckpt, use_ema=not args.no_ema, env_overrides=env_options)
+    before, after = consensus_embeddings(policy, env, args.seed)
+    return plot_consensus_pca(before, after, policy.cfg.agents, path, title=policy.cfg.method)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"summary:             {out / 'summary.json'}")
     if args.video:
         print(f"videos:              {out / 'videos'}")
+    if args.embeddings:
+        print(f"consensus embeddings: {_plot_embeddings(args, env_options, out / 'consensus_pca.png')}")
     return 0
 
 

@@ -4,9 +4,11 @@
 2. train LatentToM and the NDDP baseline on it, same network size, data, steps and seed
    (the two trainings run side by side, one process and one core each);
 3. evaluate both on the same unseen start states;
-4. print a side-by-side table, save a figure (training curves + success) and a rollout video.
+4. print a side-by-side table, save a figure (training curves + success), a rollout video and
+   a picture of the two arms' consensus embeddings over one episode (PCA, before/after SL).
 
-Everything lands in ``--out`` (default ``runs/demo``). ``--quick`` shrinks every budget (for tests).
+Everything lands in ``--out`` (default ``runs/demo``); a rerun reuses the dataset and finished
+trainings and evaluates again. ``--quick`` shrinks every budget (for tests).
 """
 
 from __future__ import annotations
@@ -23,10 +25,12 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from sheafpolicy.evaluate.cli import summary_table
-from sheafpolicy.evaluate.evaluator import EvalJob, evaluate_jobs
+from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
+from sheafpolicy.evaluate.evaluator import EVAL_SEED, EvalJob, evaluate_jobs
+from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_demo
 from sheafpolicy.evaluate.report import summarize, write_csv
-from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import TrainConfig
 from sheafpolicy.train.metrics import read_metrics
 
@@ -64,16 +68,29 @@ def _train_config(method: str, data: Path, budget: DemoBudget) -> TrainConfig:
     )
 
 
-def _train_child(config_dict: dict, out: str) -> None:
+def _train_child(config_dict: dict, out: str, resume: bool) -> None:
     from sheafpolicy.train.cli import train_run
 
-    train_run(TrainConfig.from_dict(config_dict), out)
+    train_run(TrainConfig.from_dict(config_dict), out, resume=resume)
 
 
 def _train_side_by_side(configs: dict[str, TrainConfig], out: Path) -> None:
-    """One spawned process per method; a single progress bar fed from their metrics CSVs."""
+    """One spawned process per method; a single progress bar fed from their metrics CSVs.
+
+    A method whose run already reached its last step is skipped; an interrupted one resumes.
+    """
+    steps_done = {m: max((s for s, _ in list_checkpoints(out / m)), default=0) for m in configs}
+    todo = {m: c for m, c in configs.items() if steps_done[m] < c.steps}
+    for m in set(configs) - set(todo):
+        print(f"      {m}: reusing the finished run in {out / m}")
+    if not todo:
+        return
+    configs = todo
     context = multiprocessing.get_context("spawn")
-    procs = {m: context.Process(target=_train_child, args=(c.to_dict(), str(out / m))) for m, c in configs.items()}
+    procs = {
+        m: context.Process(target=_train_child, args=(c.to_dict(), str(out / m), steps_done[m] > 0))
+        for m, c in configs.items()
+    }
     total = sum(c.steps for c in configs.values())
     for p in procs.values():
         p.start()
@@ -91,7 +108,7 @@ def _train_side_by_side(configs: dict[str, TrainConfig], out: Path) -> None:
 def _collect(path: Path, episodes: int, seed: int, workers: int) -> None:
     from sheafpolicy.data.collect import collect
 
-    collect("pusht2", episodes, path, workers=workers, seed=seed, options={"obs_mode": "state"})
+    collect("pusht2", episodes, path, workers=workers, seed=seed, resume=True, options={"obs_mode": "state"})
 
 
 def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
@@ -101,8 +118,7 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
     started = time.perf_counter()
     data = out / "pusht2_state.zarr"
     print(f"[1/4] collecting {budget.collect_episodes} expert episodes of pusht2 -> {data}")
-    if not data.exists():
-        _collect(data, budget.collect_episodes, budget.seed, workers)
+    _collect(data, budget.collect_episodes, budget.seed, workers)  # continues (or reuses) an existing store
     timings["collect"] = time.perf_counter() - started
 
     configs = {m: _train_config(m, data, budget) for m in METHODS}
@@ -123,16 +139,20 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
         summaries[method] = summarize(rows)
     timings["evaluate"] = time.perf_counter() - t
 
-    print("[4/4] writing the figure")
+    print("[4/4] writing the figures")
     figure = plot_demo({m: out / m / "metrics.csv" for m in METHODS}, summaries, out / "demo.png")
+    policy, env, _ = load_run(out / "latenttom")
+    embeddings = plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
+                                    out / "consensus_pca.png", title="latenttom")
+    env.close()
     timings["total"] = time.perf_counter() - started
     atomic_write_text(out / "summary.json", json.dumps({"budget": dataclasses.asdict(budget), "timings_s": timings, "results": summaries}, indent=2) + "\n")
     video = next(iter(sorted((out / "latenttom" / "eval" / "videos").glob("*.mp4"))), None)
-    _print_report(out, budget, summaries, timings, figure, video)
+    _print_report(out, budget, summaries, timings, figure, video, embeddings)
     return summaries
 
 
-def _print_report(out, budget, summaries, timings, figure, video) -> None:
+def _print_report(out, budget, summaries, timings, figure, video, embeddings) -> None:
     print()
     print("Two-arm Push-T: two arms push a T-shaped block onto a goal pose while keeping its initial orientation.")
     print("An episode succeeds when the block ends within 1.5 cm and 5 degrees of the goal, never turned more")
@@ -152,6 +172,7 @@ def _print_report(out, budget, summaries, timings, figure, video) -> None:
     print(f"figure (training curves + success): {figure}")
     if video is not None:
         print(f"rollout video (latenttom):          {video}")
+    print(f"consensus embeddings (latenttom):   {embeddings}  (PCA over episode 0, before/after SL)")
     for m in METHODS:
         print(f"{m + ' run':<36}{out / m}  (config.json, metrics.csv, checkpoints/, eval/episodes.csv)")
 
@@ -163,10 +184,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="evaluation worker processes (default 2)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     out = Path(args.out)
-    if (out / "nddp" / "checkpoints").exists() or (out / "latenttom" / "checkpoints").exists():
-        print(f"sheafpolicy demo: error: {out} already holds a demo run; remove it or pass --out NEW_DIR", file=sys.stderr)
+    budget = DemoBudget.quick() if args.quick else DemoBudget()
+    saved = out / "summary.json"
+    if saved.is_file() and json.loads(saved.read_text())["budget"] != dataclasses.asdict(budget):
+        print(f"sheafpolicy demo: error: {out} holds a demo run with another budget; remove it or pass --out NEW_DIR",
+              file=sys.stderr)
         return 2
-    run_demo(out, DemoBudget.quick() if args.quick else DemoBudget(), workers=args.workers)
+    run_demo(out, budget, workers=args.workers)
     return 0
 
 

@@ -11,10 +11,25 @@ from typing import Any
 
 from sheafpolicy.train.checkpoint import atomic_write_text
 
-__all__ = ["format_table", "summarize", "write_csv"]
+__all__ = ["METRIC_LABELS", "format_table", "summarize", "write_csv"]
 
-#: metrics summarised as mean +- std when present in the rows, in this order.
-SUMMARY_METRICS = ("success", "pos_err", "yaw_err", "max_yaw_err", "coverage", "arm_collision", "steps")
+#: metric -> (label, shown as a percentage); the tables show the ones the task reports, in this order.
+METRIC_LABELS = {
+    "success": ("success rate", True),
+    "pos_err": ("final position error (m)", False),
+    "yaw_err": ("final yaw error (rad)", False),
+    "max_yaw_err": ("max yaw error (rad)", False),
+    "coverage": ("goal coverage", False),
+    "in_pot": ("beans in the pot", False),
+    "spilled": ("beans spilled", False),
+    "rest_err": ("distance from rest (m)", False),
+    "max_tilt": ("max plate tilt (rad)", False),
+    "arm_collision": ("arm-arm collisions", True),
+    "steps": ("episode length (steps)", False),
+}
+
+#: columns that identify an episode rather than measure it.
+BOOKKEEPING = ("episode", "seed")
 
 
 def write_csv(rows: list[dict[str, Any]], path: str | Path) -> None:
@@ -36,14 +51,17 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """``{"episodes": n, "<metric>_mean": m, "<metric>_std": s, ..., "outcomes": {class: count}}``."""
+    """``{"episodes": n, "<metric>_mean": m, "<metric>_std": s, ..., "outcomes": {class: count}}``.
+
+    Every numeric or boolean column (the env's metrics, ``steps``) is a metric; std is the sample std.
+    """
     if not rows:
         raise ValueError("no episodes to summarise")
     summary: dict[str, Any] = {"episodes": len(rows)}
-    for metric in SUMMARY_METRICS:
+    metrics = [k for k, v in rows[0].items() if isinstance(v, (bool, int, float)) and k not in BOOKKEEPING]
+    for metric in metrics:
         values = [float(r[metric]) for r in rows if metric in r]
-        if values:
-            summary[f"{metric}_mean"], summary[f"{metric}_std"] = _mean_std(values)
+        summary[f"{metric}_mean"], summary[f"{metric}_std"] = _mean_std(values)
     summary["outcomes"] = dict(sorted(Counter(str(r["outcome"]) for r in rows).items()))
     return summary
 

@@ -29,7 +29,7 @@ from typing import Any
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
 from sheafpolicy.evaluate.plots import plot_success_vs_severity
-from sheafpolicy.evaluate.report import format_table, summarize, write_csv
+from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import load_config
 
@@ -79,8 +79,8 @@ def _mean_std(values: list[float]) -> str:
 
 
 def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str:
-    metrics = [("success", "success"), ("pos_err", "pos. err (m)"), ("yaw_err", "final yaw err"),
-               ("max_yaw_err", "max yaw err"), ("coverage", "coverage")]
+    present = {k for seeds in results.values() for s in seeds.values() for k in s["eval"].get(condition, {})}
+    metrics = [(m, label) for m, (label, _) in METRIC_LABELS.items() if f"{m}_mean" in present and m != "steps"]
     header = ["method", "seeds", *(label for _, label in metrics), "outcomes (all seeds)", "train time (s)"]
     rows = []
     for method, seeds in results.items():

@@ -1,5 +1,6 @@
 """Training: run configs, the trainer, checkpoints (safetensors + JSON), metrics."""
 
+from sheafpolicy.train.build import build_policy, load_policy
 from sheafpolicy.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, save_checkpoint
 from sheafpolicy.train.config import TrainConfig, load_config
 from sheafpolicy.train.trainer import Trainer, seed_everything
@@ -8,9 +9,11 @@ __all__ = [
     "CheckpointError",
     "TrainConfig",
     "Trainer",
+    "build_policy",
     "latest_checkpoint",
     "load_checkpoint",
     "load_config",
+    "load_policy",
     "save_checkpoint",
     "seed_everything",
 ]
