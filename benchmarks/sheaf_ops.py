@@ -14,9 +14,6 @@ parameters and ``x``. The build of ``L`` therefore counts. Methods:
   :math:`-F_u^\top F_v` and their transposes) and an uncoalesced spmm
   ``y = index_add(rows, values * x[cols])`` (what ``torch_sparse.spmm`` computes).
 - ``dense``: the dense ``[N d, N d]`` matrix assembled each step, then a mat-vec (``N <= 1000``).
-- ``proto_nomask`` / ``proto_stacked`` (prototypes for the core, not library API):
-  the matrix-free operator on the raw parameter without the stalk mask product, and a variant that
-  applies both sides' maps in one einsum each way on the stacked ``[2, E, d, d]`` parameter.
 
 Random graphs: ``E = 5N`` unique random pairs (mean degree 10), drawn without a loop over edges.
 Each case runs in a forked process, so its peak memory is its own: the reported
@@ -25,7 +22,7 @@ minus its resident set when it started (the imported libraries). Cases whose est
 set exceeds the memory budget are skipped and say so.
 
 Run: ``.venv/bin/python benchmarks/sheaf_ops.py`` (writes ``benchmarks/results/sheaf_ops.json``
-and ``docs/benchmarks_sheaf.md``).
+and ``benchmarks/results/sheaf_ops.md``; docs/benchmarks.md quotes the table).
 """
 
 from __future__ import annotations
@@ -45,15 +42,14 @@ from tqdm import tqdm
 
 from sheafpolicy.graph import AgentGraph
 from sheafpolicy.sheaf import CellularSheaf
-from sheafpolicy.sheaf.operators import degree_blocks, laplacian
+from sheafpolicy.sheaf.operators import degree_blocks
 
 ROOT = Path(__file__).resolve().parents[1]
-METHODS = ("matrix_free", "assembled_spmm", "assembled_gather", "nsd_spmm", "dense", "proto_nomask", "proto_stacked")
+METHODS = ("matrix_free", "assembled_spmm", "assembled_gather", "nsd_spmm", "dense")
 SIZES = (100, 1_000, 10_000, 100_000)
 DIMS = (4, 16, 64)
 REPEATS = {100: 15, 1_000: 9, 10_000: 5, 100_000: 3}
 DENSE_MAX_NODES = 1_000
-PROTOTYPE_MAX_NODES = 10_000
 #: timed steps stop once they add up to this many seconds (at least one after the warm-up).
 CASE_TIME_CAP_S = 5.0
 #: assembled-matrix cases whose estimated step time is over this are skipped (to keep the run ~10 min).
@@ -117,9 +113,9 @@ def make_step(method: str, sheaf: CellularSheaf, x: torch.Tensor):
         rows, cols = block_indices(edges, n, d)
 
         def nsd() -> torch.Tensor:
-            f_u, f_v = sheaf.maps()
-            off = -f_u.transpose(-1, -2) @ f_v
-            values = torch.cat([degree_blocks(edges, (f_u, f_v), n, d, f_u), off, off.transpose(-1, -2)]).reshape(-1)
+            maps = sheaf.maps()
+            off = -maps[0].transpose(-1, -2) @ maps[1]
+            values = torch.cat([degree_blocks(edges, maps, n, d, maps[0]), off, off.transpose(-1, -2)]).reshape(-1)
             flat = x.reshape(-1)
             return flat.new_zeros(n * d).index_add(0, rows, values * flat[cols]).reshape(n, d)
 
@@ -128,28 +124,15 @@ def make_step(method: str, sheaf: CellularSheaf, x: torch.Tensor):
         nodes = torch.arange(n)
 
         def dense() -> torch.Tensor:
-            f_u, f_v = sheaf.maps()
-            off = -f_u.transpose(-1, -2) @ f_v
+            maps = sheaf.maps()
+            off = -maps[0].transpose(-1, -2) @ maps[1]
             blocks = x.new_zeros(n, n, d, d)
-            blocks = blocks.index_put((nodes, nodes), degree_blocks(edges, (f_u, f_v), n, d, f_u))
+            blocks = blocks.index_put((nodes, nodes), degree_blocks(edges, maps, n, d, maps[0]))
             blocks = blocks.index_put((edges[0], edges[1]), off).index_put((edges[1], edges[0]), off.transpose(-1, -2))
             matrix = blocks.permute(0, 2, 1, 3).reshape(n * d, n * d)
             return (matrix @ x.reshape(-1)).reshape(n, d)
 
         return dense
-    params = sheaf.maps.matrices  # [2, E, d, d]
-    if method == "proto_nomask":
-        return lambda: laplacian(x, edges, (params[0], params[1]))
-    if method == "proto_stacked":
-        flat_nodes = edges.reshape(-1)
-
-        def stacked() -> torch.Tensor:
-            applied = torch.einsum("seij,sej->sei", params, x[edges])  # [2, E, d]: F_u x_u, F_v x_v
-            delta = applied[1] - applied[0]
-            back = torch.einsum("seij,sei->sej", params, torch.stack([-delta, delta]))
-            return x.new_zeros(n, d).index_add(0, flat_nodes, back.reshape(-1, d))
-
-        return stacked
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
 
 
@@ -161,8 +144,6 @@ def estimate_bytes(method: str, num_nodes: int, dim: int) -> float:
     library_maps = 25 * maps  # parameter, grad, bool mask, masked copy, einsum map-grads
     per_method = {
         "matrix_free": library_maps,
-        "proto_nomask": 16 * maps,
-        "proto_stacked": 16 * maps,
         # + the dense [Nd, Nd] product grad_y x^T that torch.sparse.mm's backward forms before masking it
         "assembled_spmm": library_maps + 70 * nnz + 8 * (num_nodes * dim) ** 2,
         "assembled_gather": library_maps + 70 * nnz,  # int64 indices, keep-mask, coalesce sort, grads
@@ -315,10 +296,9 @@ def markdown(report: dict) -> str:
         "a gather/`index_add` spmm on the matrix's indices and values (backward stays sparse); `nsd_spmm` = Neural Sheaf Diffusion's",
         "scheme (block indices built once, vectorised; per-step block values + uncoalesced gather/`index_add`",
         "spmm, as `torch_sparse.spmm`); `dense` = dense `[Nd, Nd]` L each step (N <= 1000);",
-        "`proto_nomask` / `proto_stacked` = prototypes of a faster core (no stalk-mask product for uniform",
-        "stalks; both sides in one einsum on the stacked `[2, E, d, d]` maps). `skipped (memory)` = the",
+        "`skipped (memory)` = the",
         "estimated working set is over the budget; `skipped (time)` = an assembled case estimated over",
-        f"{STEP_TIME_LIMIT_S:.0f} s per step; `-` = not run (dense above N = {DENSE_MAX_NODES}, prototypes above N = {PROTOTYPE_MAX_NODES}).",
+        f"{STEP_TIME_LIMIT_S:.0f} s per step; `-` = not run (dense above N = {DENSE_MAX_NODES}).",
         "",
     ]
     return "\n".join(lines)
@@ -341,7 +321,7 @@ def main() -> None:
     parser.add_argument("--repeat-scale", type=float, default=1.0, help="multiplies the repeats per size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=ROOT / "benchmarks/results/sheaf_ops.json")
-    parser.add_argument("--markdown", type=Path, default=ROOT / "docs/benchmarks_sheaf.md")
+    parser.add_argument("--markdown", type=Path, default=ROOT / "benchmarks/results/sheaf_ops.md")
     args = parser.parse_args()
 
     with open("/proc/meminfo") as f:
@@ -356,7 +336,7 @@ def main() -> None:
             bar.set_postfix_str(f"N={n} d={d} {method}")
             estimate = estimate_bytes(method, n, d)
             nnz = (n + MEAN_DEGREE * n) * d * d
-            if (method == "dense" and n > DENSE_MAX_NODES) or (method.startswith("proto") and n > PROTOTYPE_MAX_NODES):
+            if method == "dense" and n > DENSE_MAX_NODES:
                 results[method] = None
             elif estimate > budget:
                 results[method] = {"status": f"skipped (memory: {estimate / 1e9:.1f} GB est.)", "estimate_gb": estimate / 1e9}

@@ -9,7 +9,7 @@ import sys
 #: sub-command -> ("module", "description"); each module exposes ``main(argv) -> int``.
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": ("sheafpolicy.data.collect", "run a scripted expert and write a zarr dataset"),
-    "train": ("sheafpolicy.train.cli", "train a policy on a zarr dataset"),
+    "train": ("sheafpolicy.evaluate.train_command", "train a policy on a zarr dataset (optional periodic rollouts)"),
     "eval": ("sheafpolicy.evaluate.cli", "evaluate a trained policy with seeded rollouts"),
     "demo": ("sheafpolicy.evaluate.demo", "the main job on an embedded default"),
     "reproduce": ("sheafpolicy.evaluate.reproduce", "the paper's protocol for one task"),

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from sheafpolicy.evaluate import cli as eval_cli
-from sheafpolicy.train import cli as train_cli
+from sheafpolicy.evaluate import train_command as train_cli
 
 
 def _train(tmp_path, *extra):
@@ -102,6 +102,18 @@ def test_cli_resume_equals_an_uninterrupted_run(dataset, tmp_path):
         for name, tensor in full[group].items():
             assert torch.equal(tensor, split[group][name]), (group, name)
     assert (tmp_path / "full" / "metrics.csv").read_text().count("\n") == (tmp_path / "split" / "metrics.csv").read_text().count("\n")
+
+
+def test_cli_train_with_periodic_evaluation(dataset, tmp_path, capsys):
+    from sheafpolicy.train.metrics import read_metrics
+
+    args = ["--task", "pusht2", "--method", "nddp", "--data", str(dataset), "--out", str(tmp_path / "run")]
+    assert train_cli.main([*args, *TINY, "eval_every=2", "eval_episodes=2", "progress=false"]) == 0
+    assert "eval_metrics.csv" in capsys.readouterr().out
+    rows = read_metrics(tmp_path / "run" / "eval_metrics.csv")
+    assert [r["step"] for r in rows] == [2, 3]  # every 2 steps and at the end (steps=3)
+    for row in rows:
+        assert 0.0 <= row["eval/success"] <= 1.0 and row["eval/pos_err"] > 0 and row["eval/steps"] >= 1
 
 
 @pytest.mark.parametrize("method", ["cdp", "nddp", "ncddp", "latenttom"])

@@ -134,6 +134,7 @@ def test_rgb_observations_and_video(tmp_path):
     assert (tmp_path / "ep.mp4").stat().st_size > 0
     with pytest.raises(ValueError, match="gif or .mp4"):
         save_video([env.render()], tmp_path / "ep.avi")
+    env.close()  # free the EGL renderers before interpreter shutdown
 
 
 def test_local_rgb_view_uses_each_agents_own_camera():
@@ -141,6 +142,7 @@ def test_local_rgb_view_uses_each_agents_own_camera():
     obs, _ = env.reset(seed=0)
     assert "con/state" not in obs["arm0"]
     assert not np.array_equal(obs["arm0"]["con/camera_rgb"], obs["arm1"]["con/camera_rgb"])
+    env.close()
 
 
 @pytest.mark.parametrize("dropout", [0.0, 0.999])

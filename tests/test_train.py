@@ -126,6 +126,25 @@ def test_loss_goes_down_and_lr_follows_warmup(tmp_path):
     assert TrainConfig.from_dict(saved) == config
 
 
+def test_periodic_evaluation_sees_the_ema_weights_and_leaves_training_unchanged(tmp_path):
+    config = tiny_config(eval_every=3)  # steps=8: evaluations after steps 3, 6 and 8
+    calls = []
+
+    def on_evaluate(step, policy):
+        calls.append((step, policy, policy.training))
+        torch.randn(100)  # draws from the global RNG; the trainer must restore it
+        return {"success": step / 10, "pos_err": 1.0}
+
+    torch.manual_seed(123)
+    trainer = Trainer(config, tiny_policy(), SyntheticSequences(), tmp_path / "eval", on_evaluate=on_evaluate)
+    losses = trainer.fit()
+    assert [c[0] for c in calls] == [3, 6, 8]
+    assert all(c[1] is trainer.ema.model for c in calls) and trainer.policy.training
+    rows = read_metrics(tmp_path / "eval" / "eval_metrics.csv")
+    assert [(r["step"], r["eval/success"], r["eval/pos_err"]) for r in rows] == [(3, 0.3, 1.0), (6, 0.6, 1.0), (8, 0.8, 1.0)]
+    assert losses == train(tmp_path / "plain", tiny_config())  # eval_every may change on --resume: same numbers
+
+
 def test_gradient_clipping_bounds_the_update(tmp_path):
     config = tiny_config(steps=1, warmup_steps=0, grad_clip=1e-3)
     trainer = Trainer(config, tiny_policy(), SyntheticSequences(), tmp_path)

@@ -44,15 +44,23 @@ DESCRIPTIONS = {
 }
 
 
+#: The network and action window of both methods (overrides of the ``small`` preset). Two U-Net
+#: levels on an 8-step horizon make a training step about twice as cheap as the preset's three
+#: levels on 16 steps, and re-planning every 4 control steps instead of 8 closes the loop often
+#: enough for the pushes to land (offline: 0/6 -> 1/6 successes at 700 steps; docs/results.md).
+DEMO_POLICY = {"horizon": 8, "n_action_steps": 4, "down_dims": [32, 64]}
+
+
 @dataclasses.dataclass(frozen=True)
 class DemoBudget:
     """Sizes of the demo; the defaults take about 8 minutes on 2 CPU cores shared with other jobs."""
 
-    collect_episodes: int = 40
-    train_steps: int = 400
-    batch_size: int = 64
+    collect_episodes: int = 120
+    train_steps: int = 1000
+    batch_size: int = 32
     eval_episodes: int = 10
     seed: int = 0
+    policy: dict = dataclasses.field(default_factory=lambda: dict(DEMO_POLICY))
 
     @classmethod
     def quick(cls) -> "DemoBudget":
@@ -64,7 +72,7 @@ def _train_config(method: str, data: Path, budget: DemoBudget) -> TrainConfig:
         task="pusht2", method=method, data=str(data), seed=budget.seed, steps=budget.train_steps,
         batch_size=budget.batch_size, lr=1e-3, warmup_steps=min(50, budget.train_steps // 10),
         log_every=max(1, min(10, budget.train_steps // 10)), checkpoint_every=budget.train_steps,
-        keep_checkpoints=1, progress=False,
+        keep_checkpoints=1, progress=False, policy=dict(budget.policy),
     )
 
 
@@ -122,7 +130,8 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
     timings["collect"] = time.perf_counter() - started
 
     configs = {m: _train_config(m, data, budget) for m in METHODS}
-    print(f"[2/4] training {' and '.join(METHODS)}: {budget.train_steps} steps, batch {budget.batch_size}, same seed")
+    print(f"[2/4] training {' and '.join(METHODS)}: {budget.train_steps} steps, batch {budget.batch_size}, "
+          f"same network, data and seed")
     t = time.perf_counter()
     _train_side_by_side(configs, out)
     timings["train"] = time.perf_counter() - t

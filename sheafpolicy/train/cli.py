@@ -1,30 +1,33 @@
-"""``sheafpolicy train``: train one method on a zarr dataset into a run directory.
+"""The parts of ``sheafpolicy train`` below the evaluate layer: its flags, its config, the run.
+
+The command itself (``main``) is ``sheafpolicy.evaluate.train_command``, which adds the
+periodic evaluation rollouts (``eval_every=N``) that this layer may not import.
 
     sheafpolicy train --task pusht2 --method latenttom --data data/pusht2.zarr --out runs/lt \\
         [--config cfg.yaml] [steps=2000 batch_size=32 policy.horizon=16 ...] [--resume]
 
-The run directory gets ``config.json`` (the full config), ``metrics.csv`` and
-``checkpoints/step_*/``. ``--resume`` continues from the newest checkpoint with the saved
-config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every`` and
-``keep_checkpoints`` may change). Bad input exits with status 2 and one line naming the problem.
+The run directory gets ``config.json`` (the full config), ``metrics.csv``, ``eval_metrics.csv``
+(with ``eval_every``) and ``checkpoints/step_*/``. ``--resume`` continues from the newest
+checkpoint with the saved config (only ``progress``, ``num_workers``, ``log_every``,
+``checkpoint_every``, ``keep_checkpoints``, ``eval_every`` and ``eval_episodes`` may change).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sheafpolicy.train.checkpoint import CheckpointError
 from sheafpolicy.train.config import TrainConfig, load_config
 
-__all__ = ["main", "prepare_run", "train_run"]
+__all__ = ["parser", "prepare_run", "train_run"]
 
 
-def _parser() -> argparse.ArgumentParser:
+def parser() -> argparse.ArgumentParser:
+    """The flags of ``sheafpolicy train``."""
     parser = argparse.ArgumentParser(prog="sheafpolicy train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", help="task name, e.g. pusht2 (must match the dataset)")
     parser.add_argument("--method", help="cdp, nddp, ncddp, latenttom or latenttom_sl")
@@ -59,8 +62,13 @@ def prepare_run(args: argparse.Namespace) -> TrainConfig:
     return config
 
 
-def train_run(config: TrainConfig, out: str | Path, resume: bool = False) -> dict[str, Any]:
-    """Load the dataset, build and fit the policy, train; returns a small summary."""
+def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
+              on_evaluate: Callable[[int, Any], dict[str, float]] | None = None) -> dict[str, Any]:
+    """Load the dataset, build and fit the policy, train; returns a small summary.
+
+    on_evaluate: ``(step, policy) -> {metric: value}``, called every ``config.eval_every`` steps
+    (see :class:`~sheafpolicy.train.trainer.Trainer`).
+    """
     data = Path(config.data)
     if not data.exists():
         raise FileNotFoundError(f"dataset not found: {data} (write one with `sheafpolicy collect`)")
@@ -77,32 +85,10 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False) -> dic
     policy.fit_normalizer(dataset.normalizer_data())
     extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": _jsonable(meta)}
     started = time.perf_counter()
-    losses = Trainer(config, policy, dataset, out, extra_state=extra).fit(resume=resume)
+    losses = Trainer(config, policy, dataset, out, extra_state=extra, on_evaluate=on_evaluate).fit(resume=resume)
     return {"steps_run": len(losses), "final_loss": losses[-1] if losses else None, "seconds": time.perf_counter() - started}
 
 
 def _jsonable(value: Any) -> Any:
     """Meta values as plain JSON (tuples -> lists, numpy scalars/arrays -> Python)."""
     return json.loads(json.dumps(value, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
-    try:
-        config = prepare_run(args)
-        summary = train_run(config, args.out, resume=args.resume)
-    except (ValueError, TypeError, FileNotFoundError, FileExistsError, CheckpointError) as exc:
-        print(f"sheafpolicy train: error: {exc}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    print(f"trained {config.method} on {config.task}: {summary['steps_run']} steps in {summary['seconds']:.0f} s"
-          + (f", final loss {summary['final_loss']:.4f}" if summary["final_loss"] is not None else ""))
-    print(f"  config:      {out / 'config.json'}")
-    print(f"  metrics:     {out / 'metrics.csv'}")
-    print(f"  checkpoints: {out / 'checkpoints'}")
-    print(f"  evaluate:    sheafpolicy eval --ckpt {out} --episodes 20")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

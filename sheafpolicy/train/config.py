@@ -58,6 +58,10 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     log_every: int = 10
     checkpoint_every: int = 500
+    # Periodic evaluation rollouts (``sheafpolicy train``): every ``eval_every`` steps and at the
+    # end, ``eval_episodes`` seeded episodes of the EMA policy into ``eval_metrics.csv``; 0 = never.
+    eval_every: int = 0
+    eval_episodes: int = 5
     keep_checkpoints: int = 2
     num_workers: int = 0
     torch_threads: int = 1
@@ -70,10 +74,10 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"config: method must be one of {', '.join(METHODS)}; got {self.method!r}")
-        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints", "torch_threads"):
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints", "torch_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "num_workers", "seed"):
+        for name in ("warmup_steps", "num_workers", "seed", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config: {name} must be >= 0, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)):

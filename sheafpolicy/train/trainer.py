@@ -9,6 +9,13 @@ One optimizer step ``s`` (0-based) does::
 Checkpoints (every ``checkpoint_every`` steps and at the end) hold the model, EMA and
 optimizer tensors (safetensors) and the step, config, scheduler state and RNG states (JSON),
 so ``fit(resume=True)`` continues with bit-identical losses on CPU.
+
+Periodic evaluation: given ``on_evaluate(step, policy) -> {name: value}`` and
+``config.eval_every > 0``, the trainer calls it every ``eval_every`` steps and at the end with the
+EMA weights (the raw ones without EMA), logs the values as ``eval/<name>`` rows of
+``eval_metrics.csv`` and prints them above the progress bar. The global RNG states are restored
+afterwards, so evaluating does not change the training numbers. The trainer does not know what
+an evaluation is (rollouts live in the evaluate layer, ``sheafpolicy.evaluate.train_command``).
 The policy is anything with ``compute_loss(batch) -> {"loss": tensor, ...}`` (the policy
 layer's ``LatentToMPolicy``; tests use a small stand-in).
 """
@@ -50,7 +57,12 @@ from sheafpolicy.train.state import (
 __all__ = ["Trainer", "seed_everything"]
 
 #: config keys a resumed run may change (they do not change the numbers it computes).
-RESUMABLE_CHANGES = frozenset({"progress", "num_workers", "log_every", "checkpoint_every", "keep_checkpoints"})
+RESUMABLE_CHANGES = frozenset(
+    {"progress", "num_workers", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every", "eval_episodes"}
+)
+
+#: ``on_evaluate(step, policy) -> {metric: value}``: the periodic evaluation callback.
+EvaluateFn = Callable[[int, nn.Module], dict[str, float]]
 
 
 def seed_everything(seed: int) -> None:
@@ -66,6 +78,7 @@ class Trainer:
 
     extra_state: JSON-able facts stored in every checkpoint (e.g. the policy config and the
     dataset's meta) so that evaluation can rebuild the policy without the training script.
+    on_evaluate: the periodic evaluation callback (module docstring); None: no evaluation.
     """
 
     def __init__(
@@ -76,6 +89,7 @@ class Trainer:
         run_dir: str | Path,
         extra_state: dict[str, Any] | None = None,
         collate_fn: Callable | None = None,
+        on_evaluate: EvaluateFn | None = None,
     ):
         if not callable(getattr(policy, "compute_loss", None)):
             raise TypeError(f"{type(policy).__name__} has no compute_loss(batch) method")
@@ -85,6 +99,7 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.extra_state = dict(extra_state or {})
         self.collate_fn = collate_fn
+        self.on_evaluate = on_evaluate
         self.optimizer = torch.optim.AdamW(
             policy.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
         )
@@ -165,6 +180,12 @@ class Trainer:
         save_config(config, self.run_dir / "config.json")
         end = config.steps if stop_at is None else min(stop_at, config.steps)
         logger = MetricsLogger(self.run_dir / "metrics.csv", resume_step=self.step if resume else None)
+        evaluates = self.on_evaluate is not None and config.eval_every > 0
+        eval_logger = (
+            MetricsLogger(self.run_dir / "eval_metrics.csv", resume_step=self.step if resume else None, tensorboard=False)
+            if evaluates
+            else None
+        )
         losses: list[float] = []
         bar = tqdm(total=end, initial=self.step, disable=not config.progress, desc=f"train {config.method}", unit="step")
         self.policy.train()
@@ -180,12 +201,30 @@ class Trainer:
                     logger.log(self.step, {**values, "samples_per_s": rate})
                 bar.update(1)
                 bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}", samples_s=f"{rate:.0f}")
+                if evaluates and (self.step % config.eval_every == 0 or self.step == end):
+                    metrics = {f"eval/{k}": float(v) for k, v in self.evaluate().items()}
+                    eval_logger.log(self.step, metrics)
+                    if config.progress:
+                        bar.write(f"step {self.step}: " + ", ".join(f"{k} {v:.4g}" for k, v in metrics.items()))
                 if self.step % config.checkpoint_every == 0 or self.step == end:
                     self.save()
         finally:
             bar.close()
             logger.close()
+            if eval_logger is not None:
+                eval_logger.close()
         return losses
+
+    def evaluate(self) -> dict[str, float]:
+        """``on_evaluate(step, EMA policy or policy)`` with the RNG states kept and train mode restored."""
+        if self.on_evaluate is None:
+            raise ValueError("this Trainer has no on_evaluate callback")
+        rng = capture_rng_state()
+        try:
+            return dict(self.on_evaluate(self.step, self.ema.model if self.ema is not None else self.policy))
+        finally:
+            restore_rng_state(rng)
+            self.policy.train()
 
     def train_step(self, batch: Any) -> dict[str, float]:
         """One optimizer step on ``batch``; returns the loss terms and the lr it used."""

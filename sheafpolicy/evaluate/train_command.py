@@ -1,0 +1,100 @@
+"""``sheafpolicy train``: train one method on a zarr dataset, with periodic evaluation rollouts.
+
+    sheafpolicy train --task pusht2 --method latenttom --data data/pusht2.zarr --out runs/lt \\
+        [--config cfg.yaml] [steps=2000 batch_size=32 policy.horizon=16 ...] [eval_every=500 eval_episodes=5] [--resume]
+
+The run directory gets ``config.json`` (the full config), ``metrics.csv`` (losses, lr, speed),
+``checkpoints/step_*/`` and, with ``eval_every=N``, ``eval_metrics.csv``: every ``N`` steps and
+at the end, ``eval_episodes`` seeded episodes of the EMA policy in the dataset's env, one row of
+episode means (``eval/success``, ``eval/pos_err``, ...) per evaluation. The evaluation seeds
+start at :data:`PERIODIC_EVAL_SEED`, apart from ``sheafpolicy eval``'s, so watching them does not
+select on the final test episodes. ``--resume`` continues from the newest checkpoint with the
+saved config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every``,
+``keep_checkpoints``, ``eval_every`` and ``eval_episodes`` may change). Bad input exits with
+status 2 and one line naming the problem.
+
+The flags, the config and the run itself are ``sheafpolicy.train.cli`` (the train layer may not
+import evaluation); this module only adds the rollouts.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+from sheafpolicy.evaluate.evaluator import evaluate_policy
+from sheafpolicy.evaluate.loading import make_env_for
+from sheafpolicy.evaluate.report import summarize
+from sheafpolicy.train.checkpoint import CheckpointError
+from sheafpolicy.train.cli import parser, prepare_run, train_run
+from sheafpolicy.train.config import TrainConfig
+
+__all__ = ["PERIODIC_EVAL_SEED", "RolloutEvaluation", "main"]
+
+#: seed of episode 0 of every periodic evaluation (``sheafpolicy eval`` starts at EVAL_SEED = 100_000).
+PERIODIC_EVAL_SEED = 200_000
+
+
+class RolloutEvaluation:
+    """``on_evaluate`` for the trainer: ``(step, policy) -> {metric: mean over episodes}``.
+
+    Runs ``episodes`` episodes with seeds ``seed, seed + 1, ...`` (the same ones at every
+    evaluation, so the rows are comparable) in one env made from the dataset's meta.
+    """
+
+    def __init__(self, meta: dict[str, Any], episodes: int, seed: int = PERIODIC_EVAL_SEED):
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        self.env = make_env_for(meta)
+        self.episodes = episodes
+        self.seed = seed
+
+    def __call__(self, step: int, policy: Any) -> dict[str, float]:
+        rows = evaluate_policy(policy, self.env, self.episodes, seed=self.seed, progress=False)
+        summary = summarize(rows)
+        return {name[: -len("_mean")]: value for name, value in summary.items() if name.endswith("_mean")}
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _dataset_meta(config: TrainConfig) -> dict[str, Any]:
+    from sheafpolicy.data import ReplayBuffer
+
+    data = Path(config.data)
+    if not data.exists():
+        raise FileNotFoundError(f"dataset not found: {data} (write one with `sheafpolicy collect`)")
+    return ReplayBuffer.open(data).attrs
+
+
+def main(argv: list[str] | None = None) -> int:
+    command = parser()
+    command.description = __doc__
+    args = command.parse_args(sys.argv[1:] if argv is None else argv)
+    evaluation = None
+    try:
+        config = prepare_run(args)
+        if config.eval_every > 0:
+            evaluation = RolloutEvaluation(_dataset_meta(config), config.eval_episodes)
+        summary = train_run(config, args.out, resume=args.resume, on_evaluate=evaluation)
+    except (ValueError, TypeError, FileNotFoundError, FileExistsError, CheckpointError) as exc:
+        print(f"sheafpolicy train: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if evaluation is not None:
+            evaluation.close()
+    out = Path(args.out)
+    print(f"trained {config.method} on {config.task}: {summary['steps_run']} steps in {summary['seconds']:.0f} s"
+          + (f", final loss {summary['final_loss']:.4f}" if summary["final_loss"] is not None else ""))
+    print(f"  config:      {out / 'config.json'}")
+    print(f"  metrics:     {out / 'metrics.csv'}")
+    if config.eval_every > 0:
+        print(f"  rollouts:    {out / 'eval_metrics.csv'}  ({config.eval_episodes} episodes every {config.eval_every} steps)")
+    print(f"  checkpoints: {out / 'checkpoints'}")
+    print(f"  evaluate:    sheafpolicy eval --ckpt {out} --episodes 20")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
