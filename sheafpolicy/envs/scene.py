@@ -7,6 +7,8 @@ IK to joint targets, arm-arm contact detection and offscreen rendering.
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from dataclasses import dataclass, field
 
 import mujoco
@@ -18,6 +20,24 @@ ARM_COLOURS = (
     "0.85 0.35 0.25 1", "0.25 0.45 0.85 1", "0.3 0.7 0.35 1", "0.85 0.7 0.2 1",
     "0.6 0.35 0.75 1", "0.2 0.7 0.75 1", "0.8 0.45 0.6 1", "0.5 0.5 0.5 1",
 )
+
+
+#: scenes with open renderers, closed at exit before the EGL display they use is terminated
+#: (a renderer freed afterwards by the garbage collector prints an EGLError traceback).
+_SCENES_WITH_RENDERERS: weakref.WeakSet = weakref.WeakSet()
+
+
+def _close_renderers_at_exit() -> None:
+    for scene in list(_SCENES_WITH_RENDERERS):
+        scene.close()
+
+
+def _track_renderers(scene: "Scene") -> None:
+    if not _SCENES_WITH_RENDERERS:
+        # Registered after mujoco's own EGL exit hook (atexit runs last-in first-out), so ours runs first.
+        atexit.unregister(_close_renderers_at_exit)
+        atexit.register(_close_renderers_at_exit)
+    _SCENES_WITH_RENDERERS.add(scene)
 
 
 def ring_bases(n_arms: int, radius: float, start_angle: float = -np.pi / 2) -> list[tuple[float, float, float]]:
@@ -186,6 +206,7 @@ class Scene:
         key = (height, width)
         if key not in self._renderers:
             self._renderers[key] = mujoco.Renderer(self.model, height, width)
+            _track_renderers(self)
         r = self._renderers[key]
         r.update_scene(self.data, camera=camera)
         return r.render().copy()

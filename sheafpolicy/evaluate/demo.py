@@ -47,7 +47,7 @@ DESCRIPTIONS = {
 #: The network and action window of both methods (overrides of the ``small`` preset). Two U-Net
 #: levels on an 8-step horizon make a training step about twice as cheap as the preset's three
 #: levels on 16 steps, and re-planning every 4 control steps instead of 8 closes the loop often
-#: enough for the pushes to land (offline: 0/6 -> 1/6 successes at 700 steps; docs/results.md).
+#: enough for the pushes to land (docs/results.md, the demo section).
 DEMO_POLICY = {"horizon": 8, "n_action_steps": 4, "down_dims": [32, 64]}
 
 
@@ -56,7 +56,7 @@ class DemoBudget:
     """Sizes of the demo; the defaults take about 8 minutes on 2 CPU cores shared with other jobs."""
 
     collect_episodes: int = 120
-    train_steps: int = 1000
+    train_steps: int = 1200
     batch_size: int = 32
     eval_episodes: int = 10
     seed: int = 0
@@ -172,9 +172,13 @@ def _print_report(out, budget, summaries, timings, figure, video, embeddings) ->
     print()
     print(summary_table(summaries))
     print()
-    print(f"Budget: {budget.collect_episodes} demonstrations, {budget.train_steps} training steps per method, "
+    window = ", ".join(f"{k} {v}" for k, v in budget.policy.items())
+    print(f"Budget: {budget.collect_episodes} demonstrations, {budget.train_steps} training steps per method "
+          f"(batch {budget.batch_size}; {window}), "
           f"{budget.eval_episodes} evaluation episodes; {timings['total'] / 60:.1f} minutes in all "
           f"(collect {timings['collect']:.0f} s, train {timings['train']:.0f} s, evaluate {timings['evaluate']:.0f} s).")
+    print("For scale: every episode starts with the block 10-16 cm from its goal, so a policy that has learned")
+    print("nothing ends with a position error of about 0.13 m; the expert succeeds in every demonstration.")
     print("A demo-sized budget: expect low and noisy success rates. The full protocol (every method, 3 seeds,")
     print("50 episodes each) is `sheafpolicy reproduce --task pusht2`; see docs/results.md.")
     print()
