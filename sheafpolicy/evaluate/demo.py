@@ -53,12 +53,13 @@ DEMO_POLICY = {"horizon": 8, "n_action_steps": 4, "down_dims": [32, 64]}
 
 @dataclasses.dataclass(frozen=True)
 class DemoBudget:
-    """Sizes of the demo; the defaults take about 8 minutes on 2 CPU cores shared with other jobs."""
+    """Sizes of the demo; the defaults took 2.6 minutes on an idle 2-core CPU (docs/results.md); other
+    jobs on the cores slow the training steps 2-4 times."""
 
     collect_episodes: int = 120
-    train_steps: int = 1200
+    train_steps: int = 1500
     batch_size: int = 32
-    eval_episodes: int = 10
+    eval_episodes: int = 20
     seed: int = 0
     policy: dict = dataclasses.field(default_factory=lambda: dict(DEMO_POLICY))
 
