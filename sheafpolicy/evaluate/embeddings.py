@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from sheafpolicy.evaluate.plots import plt
+from sheafpolicy.evaluate.plots import plt, save_figure
 from sheafpolicy.evaluate.rollout import run_episode
 
 __all__ = ["consensus_embeddings", "plot_consensus_pca"]
@@ -71,9 +71,4 @@ def plot_consensus_pca(before: np.ndarray, after: np.ndarray | None, agents: lis
             ax.scatter(xy[:1, 0], xy[:1, 1], marker="o", s=60, edgecolors="k", zorder=3)
         ax.set(title=f"{title} {name}".strip(), xlabel="PC 1", ylabel="PC 2")
         ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -14,6 +14,16 @@ from sheafpolicy.train.metrics import read_metrics  # noqa: E402
 __all__ = ["plot_demo", "plot_success_vs_severity"]
 
 
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay out ``fig``, write it to ``path`` (PNG, parents created) and close it."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def _smooth(values: list[float], width: int) -> list[float]:
     """Trailing moving average over ``width`` points."""
     out, total = [], 0.0
@@ -50,12 +60,7 @@ def plot_demo(metrics_csv: dict[str, Path], summaries: dict[str, dict], path: st
     ax_eval.set_xticks([0, 1], ["success rate", "goal coverage (mean +- std)"])
     ax_eval.set(ylabel="%", ylim=(0, 105), title="evaluation")
     ax_eval.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_success_vs_severity(
@@ -68,9 +73,4 @@ def plot_success_vs_severity(
         ax.plot(xs, [100 * y for y in ys], marker="o", label=name)
     ax.set(xlabel=xlabel, ylabel="success rate (%)", ylim=(0, 105), title=title)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
