@@ -16,7 +16,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from sheafpolicy.envs import Scene, SceneSpec, make, make_expert, ring_bases
+from sheafpolicy.envs import Scene, SceneSpec, make, ring_bases, run_expert_episode
 
 
 def physics_rate(n_arms: int, seconds: float = 1.0) -> float:
@@ -46,12 +46,7 @@ def expert_success(task: str, episodes: int, **options) -> dict:
     env = make(task, **options)
     ok, lengths, outcomes, t0 = 0, [], {}, time.perf_counter()
     for seed in range(episodes):
-        expert = make_expert(env, seed)
-        env.reset(seed=seed)
-        expert.reset(env)
-        while env.agents:
-            _, _, _, _, infos = env.step(expert.act(env))
-        info = infos["arm0"]
+        info = run_expert_episode(env, seed)
         ok += int(info["success"])
         lengths.append(env.t)
         if "outcome" in info:

@@ -23,6 +23,7 @@ _LAZY = {
     "AgentPolicy": "sheafpolicy.policy.agent",
     "make": "sheafpolicy.envs",
     "make_expert": "sheafpolicy.envs",
+    "run_expert_episode": "sheafpolicy.envs",
     "TASKS": "sheafpolicy.envs",
     "MultiArmEnv": "sheafpolicy.envs",
     "save_video": "sheafpolicy.envs",

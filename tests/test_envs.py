@@ -4,7 +4,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from sheafpolicy.envs import Scene, SceneSpec, make, make_expert, ring_bases
+from sheafpolicy.envs import Scene, SceneSpec, make, ring_bases, run_expert_episode
 from sheafpolicy.envs.arm import ArmGeometry
 from sheafpolicy.envs.base import Field, express
 
@@ -95,12 +95,7 @@ def test_pusht2_local_view_is_in_the_agent_frame_with_noise():
 def test_pusht2_expert_succeeds_on_a_seeded_sample(friction):
     env = make("pusht2", friction=friction)
     for seed in range(4):
-        expert = make_expert(env, seed)
-        env.reset(seed=seed)
-        expert.reset(env)
-        while env.agents:
-            _, _, _, _, infos = env.step(expert.act(env))
-        m = infos["arm0"]
+        m = run_expert_episode(env, seed)
         assert m["success"], (seed, m)
         assert m["pos_err"] <= 0.015 and m["max_yaw_err"] <= np.deg2rad(15) and not m["arm_collision"]
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sheafpolicy.envs import make, make_expert
+from sheafpolicy.envs import make, make_expert, run_expert_episode
 from sheafpolicy.envs.pour2 import classify_pour
 
 
@@ -59,15 +59,6 @@ def test_experts_draw_both_modes():
     assert sides == {-1.0, 1.0}
 
 
-def _run_expert(env, seed):
-    expert = make_expert(env, seed)
-    env.reset(seed=seed)
-    expert.reset(env)
-    while env.agents:
-        _, _, _, _, infos = env.step(expert.act(env))
-    return infos["arm0"]
-
-
 @pytest.mark.parametrize("task,options,seeds", [
     ("pour2", {}, range(2)),
     ("transport_n", {"n_arms": 4}, range(3)),
@@ -77,5 +68,5 @@ def _run_expert(env, seed):
 def test_experts_succeed_on_a_seeded_sample(task, options, seeds):
     env = make(task, **options)
     for seed in seeds:
-        info = _run_expert(env, seed)
+        info = run_expert_episode(env, seed)
         assert info["success"], (seed, info)

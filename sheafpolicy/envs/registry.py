@@ -37,3 +37,14 @@ def make_expert(env: MultiArmEnv, seed: int | None = None):
     """The scripted expert of ``env``'s task; ``seed`` draws its per-episode variety."""
     _, expert_cls = _lookup(env.name)
     return expert_cls(np.random.default_rng(seed))
+
+
+def run_expert_episode(env: MultiArmEnv, seed: int) -> dict:
+    """Run ``env``'s expert for one episode from ``reset(seed=seed)``; returns the final metrics (``infos["arm0"]``)."""
+    expert = make_expert(env, seed)
+    env.reset(seed=seed)
+    expert.reset(env)
+    infos = {}
+    while env.agents:
+        _, _, _, _, infos = env.step(expert.act(env))
+    return infos["arm0"]
