@@ -213,6 +213,21 @@ def test_worker_processes_give_the_same_rows(toy_run):
     assert parallel == serial
 
 
+def test_in_process_episodes_run_on_one_thread(toy_run, monkeypatch):
+    """As in the workers: threads would oversubscribe cores that parallel jobs share."""
+    import sheafpolicy.evaluate.evaluator as evaluator
+
+    seen, run_task = [], evaluator._run_task
+    monkeypatch.setattr(evaluator, "_run_task", lambda task: (seen.append(torch.get_num_threads()), run_task(task))[1])
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluator.evaluate_checkpoint(toy_run, 2, progress=False)
+        assert seen == [1, 1] and torch.get_num_threads() == 2  # restored afterwards
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
     from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
     from sheafpolicy.evaluate.loading import load_run

@@ -115,10 +115,15 @@ def evaluate_jobs(jobs: dict[str, EvalJob], workers: int = 1, progress: bool = T
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in jobs}
     bar = tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress)
     if workers <= 1 or len(tasks) <= 1:
-        for task in tasks:
-            name, row = _run_task(task)
-            results[name].append(row)
-            bar.update(1)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # as in the workers: batch-1 inference gains nothing from threads
+        try:
+            for task in tasks:
+                name, row = _run_task(task)
+                results[name].append(row)
+                bar.update(1)
+        finally:
+            torch.set_num_threads(threads)
     else:
         with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)), _worker_init) as pool:
             for name, row in pool.imap_unordered(_run_task, tasks):

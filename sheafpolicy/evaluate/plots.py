@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from sheafpolicy.train.metrics import read_metrics  # noqa: E402
 
-__all__ = ["plot_demo", "plot_success_vs_severity"]
+__all__ = ["plot_demo", "plot_success_by_method", "plot_success_vs_severity", "plot_training_curves"]
 
 
 def save_figure(fig, path: str | Path) -> Path:
@@ -33,20 +33,68 @@ def _smooth(values: list[float], width: int) -> list[float]:
     return out
 
 
+def _plot_losses(ax, metrics_csv: dict[str, list[Path]]) -> None:
+    """Smoothed diffusion loss against step: one thin line per run, their mean bold, a colour per method."""
+    for color, (name, paths) in enumerate(metrics_csv.items()):
+        curves = []
+        for csv_path in paths:
+            rows = read_metrics(csv_path)
+            key = "diffusion" if rows and "diffusion" in rows[0] else "loss"
+            values = [r[key] for r in rows]
+            curves.append(([r["step"] for r in rows], _smooth(values, max(1, len(values) // 20))))
+            if len(paths) > 1:
+                ax.plot(*curves[-1], color=f"C{color}", alpha=0.3, linewidth=0.8)
+        length = min(len(steps) for steps, _ in curves)
+        mean = [sum(values[i] for _, values in curves) / len(curves) for i in range(length)]
+        label = name if len(paths) == 1 else f"{name} (mean of {len(paths)} seeds)"
+        ax.plot(curves[0][0][:length], mean, color=f"C{color}", label=label)
+    ax.set(xlabel="training step", ylabel="diffusion loss (smoothed)", yscale="log", title="training")
+    ax.legend()
+
+
+def plot_training_curves(metrics_csv: dict[str, list[Path]], path: str | Path, title: str = "") -> Path:
+    """Diffusion loss against training step; ``metrics_csv {method: [run_dir/metrics.csv per seed]}``."""
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    _plot_losses(ax, metrics_csv)
+    if title:
+        ax.set_title(title)
+    return save_figure(fig, path)
+
+
+def plot_success_by_method(success: dict[str, dict[str, list[float]]], path: str | Path, title: str = "") -> Path:
+    """Grouped bars of mean success (one group per method, one bar per condition), seeds as dots.
+
+    success: ``{condition: {method: [success rate per seed]}}``; error bars are the std over seeds.
+    """
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    conditions = list(success)
+    methods = list(dict.fromkeys(m for per in success.values() for m in per))
+    width = 0.8 / len(conditions)
+    for k, condition in enumerate(conditions):
+        xs, means, stds = [], [], []
+        for i, method in enumerate(methods):
+            rates = [100 * r for r in success[condition].get(method, [])]
+            if not rates:
+                continue
+            mean = sum(rates) / len(rates)
+            xs.append(i + (k - (len(conditions) - 1) / 2) * width)
+            means.append(mean)
+            stds.append((sum((r - mean) ** 2 for r in rates) / max(1, len(rates) - 1)) ** 0.5)
+            ax.scatter([xs[-1]] * len(rates), rates, color="k", s=8, zorder=3)
+        ax.bar(xs, means, width, yerr=stds, capsize=3, label=condition)
+    ax.set_xticks(range(len(methods)), methods)
+    ax.set(ylabel="success rate (%, mean +- std over seeds)", ylim=(0, 105), title=title)
+    ax.legend()
+    return save_figure(fig, path)
+
+
 def plot_demo(metrics_csv: dict[str, Path], summaries: dict[str, dict], path: str | Path) -> Path:
     """Left: diffusion loss against training step per method; right: success rate and goal coverage.
 
     metrics_csv: ``{method: run_dir/metrics.csv}``; summaries: ``{method: report.summarize(rows)}``.
     """
     fig, (ax_loss, ax_eval) = plt.subplots(1, 2, figsize=(11, 4))
-    for name, csv_path in metrics_csv.items():
-        rows = read_metrics(csv_path)
-        steps = [r["step"] for r in rows]
-        key = "diffusion" if rows and "diffusion" in rows[0] else "loss"
-        values = [r[key] for r in rows]
-        ax_loss.plot(steps, _smooth(values, max(1, len(values) // 20)), label=name)
-    ax_loss.set(xlabel="training step", ylabel="diffusion loss (smoothed)", yscale="log", title="training")
-    ax_loss.legend()
+    _plot_losses(ax_loss, {name: [csv_path] for name, csv_path in metrics_csv.items()})
     names = list(summaries)
     width = 0.8 / len(names)
     for k, name in enumerate(names):

@@ -11,6 +11,11 @@ LatentToM+SL. Layout of ``--out``::
     <method>/seed_<k>/               a run directory (train CLI layout)
     <method>/seed_<k>/eval/<name>/   episodes.csv + summary.json per evaluation
     results.json, results.md         the table (mean +- std over seeds) and the commands
+    training_curves.png              diffusion loss per method (every seed, and their mean)
+    success.png                      success per method and condition (mean +- std, seeds as dots)
+    consensus_pca_<method>.png       seed 0's consensus embeddings over one episode, before/after SL
+    robustness_<fault>.png           success against fault severity (with ``--robustness``)
+    videos/<method>/episode_000.mp4  one rollout of seed 0 (LatentToM+SL if trained)
 
 A finished training (checkpoint at the last step) or evaluation (its summary.json) is skipped
 on a rerun; an interrupted training resumes from its newest checkpoint.
@@ -27,8 +32,10 @@ from pathlib import Path
 from typing import Any
 
 from sheafpolicy.evaluate.cli import parse_env_options
-from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
-from sheafpolicy.evaluate.plots import plot_success_vs_severity
+from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
+from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.loading import load_run
+from sheafpolicy.evaluate.plots import plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import load_config
@@ -62,7 +69,11 @@ def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str
               env_overrides: dict | None = None) -> dict[str, Any]:
     out = run_dir / "eval" / name
     if (out / "summary.json").is_file():
-        return json.loads((out / "summary.json").read_text())
+        summary = json.loads((out / "summary.json").read_text())
+        if summary["episodes"] != episodes:
+            raise ValueError(f"{out} holds an evaluation of {summary['episodes']} episodes, not {episodes}: "
+                             "remove it or pass the episode count it was made with")
+        return summary
     rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides)
     summary = {"faults": faults or "none", "env": env_overrides or {}, **summarize(rows)}
     write_csv(rows, out / "episodes.csv")
@@ -126,22 +137,49 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
             if args.robustness and method in ROBUSTNESS_METHODS:
                 for sweep, (_, points) in SWEEPS.items():
                     for severity, spec in points:
-                        print(f"   evaluate {sweep} {severity}: {spec}")
+                        print(f"   evaluate {sweep} {severity}: {spec} ({args.robustness_episodes} episodes)")
                         entry["eval"][f"{sweep}_{severity}"] = _evaluate(
-                            run_dir, f"{sweep}_{severity}", args.episodes, args.workers, faults=spec, env_overrides=env_options
+                            run_dir, f"{sweep}_{severity}", args.robustness_episodes, args.workers, faults=spec,
+                            env_overrides=env_options
                         )
             results.setdefault(method, {})[seed] = entry
-    _write_results(out, args, results, conditions)
+    figures = _write_figures(out, args, results, conditions, env_options)
+    _write_results(out, args, results, conditions, figures)
     return results
 
 
-def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict) -> None:
+def _write_figures(out: Path, args: argparse.Namespace, results: dict, conditions: dict, env_options: dict) -> list[Path]:
+    """Training curves, success per condition, seed 0's consensus embeddings and one rollout video."""
+    figures = [
+        plot_training_curves({m: [out / m / f"seed_{k}" / "metrics.csv" for k in seeds] for m, seeds in results.items()},
+                             out / "training_curves.png", title=f"{args.task}: training"),
+        plot_success_by_method({c: {m: [s["eval"][c]["success_mean"] for s in seeds.values()] for m, seeds in results.items()}
+                                for c in conditions}, out / "success.png", title=f"{args.task}: {args.seeds} seeds x {args.episodes} episodes"),
+    ]
+    for method in results:
+        if method == "cdp":  # one centralized embedding: nothing to compare across agents
+            continue
+        policy, env, _ = load_run(out / method / "seed_0", env_overrides=env_options)
+        figures.append(plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
+                                          out / f"consensus_pca_{method}.png", title=f"{args.task} {method}"))
+        env.close()
+    method = "latenttom_sl" if "latenttom_sl" in results else next(iter(results))
+    videos = out / "videos" / method
+    if not any(videos.glob("*.mp4")):
+        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=videos, progress=False, env_overrides=env_options)
+    return figures + sorted(videos.glob("*.mp4"))
+
+
+def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict, figures: list[Path]) -> None:
     command = "sheafpolicy reproduce " + " ".join(args.argv)
     lines = [f"# {args.task}: {args.seeds} seeds x {args.episodes} episodes, {args.steps} training steps, "
              f"{args.collect_episodes} demonstrations ({args.obs_mode} observations)", "", f"    {command}", ""]
     for name in conditions:
         lines += [f"## {name}", "", "```", _table(results, name), "```", ""]
+    lines += ["figures: " + ", ".join(str(f.relative_to(out)) for f in figures), ""]
     if args.robustness:
+        lines += [f"Fault sweeps: {args.robustness_episodes} episodes per seed and severity; severity 0 is the nominal "
+                  f"evaluation ({args.episodes} episodes).", ""]
         for sweep, (xlabel, points) in SWEEPS.items():
             curves = {}
             for method, seeds in results.items():
@@ -178,13 +216,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=None, help="a config file shared by every run")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--robustness", action="store_true", help="also run the fault sweeps")
+    parser.add_argument("--robustness-episodes", type=int, default=None,
+                        help="episodes per seed and fault severity (default: --episodes)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
                         help="env option for every evaluation (e.g. max_steps=60)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
     args = parser.parse_args(argv)
     args.argv = argv
     args.out = args.out or f"runs/reproduce_{args.task}"
-    for name in ("seeds", "episodes", "collect_episodes", "steps"):
+    if args.robustness_episodes is None:
+        args.robustness_episodes = args.episodes
+    for name in ("seeds", "episodes", "robustness_episodes", "collect_episodes", "steps"):
         if getattr(args, name) < 1:
             print(f"sheafpolicy reproduce: error: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
