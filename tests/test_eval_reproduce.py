@@ -18,7 +18,7 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path):
     assert set(first["nddp"]["0"]["eval"]) == {"nominal", "asymmetric_friction"}
     assert "## asymmetric_friction" in (out / "results.md").read_text()
     for figure in ("training_curves.png", "success.png", "consensus_pca_nddp.png", "consensus_pca_latenttom_sl.png",
-                   "videos/latenttom_sl/episode_000.mp4"):
+                   "videos/latenttom_sl/episode_000.mp4", "videos/latenttom_sl/episode_000.png"):
         assert (out / figure).stat().st_size > 0, figure
     checkpoint = out / "nddp" / "seed_1" / "checkpoints" / "step_00000002" / "manifest.json"
     stamp = checkpoint.stat().st_mtime_ns

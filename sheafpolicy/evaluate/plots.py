@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from sheafpolicy.train.metrics import read_metrics  # noqa: E402
 
-__all__ = ["plot_demo", "plot_success_by_method", "plot_success_vs_severity", "plot_training_curves"]
+__all__ = ["plot_demo", "plot_frame_strip", "plot_success_by_method", "plot_success_vs_severity", "plot_training_curves"]
 
 
 def save_figure(fig, path: str | Path) -> Path:
@@ -121,4 +121,18 @@ def plot_success_vs_severity(
         ax.plot(xs, [100 * y for y in ys], marker="o", label=name)
     ax.set(xlabel=xlabel, ylabel="success rate (%)", ylim=(0, 105), title=title)
     ax.legend()
+    return save_figure(fig, path)
+
+
+def plot_frame_strip(video: str | Path, path: str | Path, frames: int = 6) -> Path:
+    """``frames`` evenly spaced frames of a rollout video side by side, each titled by its control step."""
+    import imageio.v2 as imageio
+
+    images = imageio.mimread(video, memtest=False)
+    picks = sorted({round(i * (len(images) - 1) / max(1, frames - 1)) for i in range(frames)})
+    fig, axes = plt.subplots(1, len(picks), figsize=(2.4 * len(picks), 2.2), squeeze=False)
+    for ax, k in zip(axes[0], picks):
+        ax.imshow(images[k])
+        ax.set_title(f"step {k}", fontsize=9)
+        ax.axis("off")
     return save_figure(fig, path)

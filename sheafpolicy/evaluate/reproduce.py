@@ -15,7 +15,7 @@ LatentToM+SL. Layout of ``--out``::
     success.png                      success per method and condition (mean +- std, seeds as dots)
     consensus_pca_<method>.png       seed 0's consensus embeddings over one episode, before/after SL
     robustness_<fault>.png           success against fault severity (with ``--robustness``)
-    videos/<method>/episode_000.mp4  one rollout of seed 0 (LatentToM+SL if trained)
+    videos/<method>/episode_000.mp4  one rollout of seed 0 (LatentToM+SL if trained), and a frame strip (.png)
 
 A finished training (checkpoint at the last step) or evaluation (its summary.json) is skipped
 on a rerun; an interrupted training resumes from its newest checkpoint.
@@ -35,7 +35,7 @@ from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
 from sheafpolicy.evaluate.loading import load_run
-from sheafpolicy.evaluate.plots import plot_success_by_method, plot_success_vs_severity, plot_training_curves
+from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import load_config
@@ -164,10 +164,10 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
                                           out / f"consensus_pca_{method}.png", title=f"{args.task} {method}"))
         env.close()
     method = "latenttom_sl" if "latenttom_sl" in results else next(iter(results))
-    videos = out / "videos" / method
-    if not any(videos.glob("*.mp4")):
-        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=videos, progress=False, env_overrides=env_options)
-    return figures + sorted(videos.glob("*.mp4"))
+    video = out / "videos" / method / "episode_000.mp4"
+    if not video.is_file():
+        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=video.parent, progress=False, env_overrides=env_options)
+    return figures + [video, plot_frame_strip(video, video.with_suffix(".png"))]
 
 
 def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict, figures: list[Path]) -> None:
