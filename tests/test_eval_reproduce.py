@@ -57,3 +57,13 @@ def test_fault_sweeps_use_their_own_episode_count(tmp_path, capsys):
     # another episode count would mix two protocols in one table: refused
     assert reproduce_main(argv(3)) == 2
     assert "holds an evaluation of 2 episodes, not 3" in capsys.readouterr().err
+
+
+def test_sweep_baseline_uses_the_sweeps_start_states(tmp_path):
+    from sheafpolicy.evaluate.report import write_csv
+    from sheafpolicy.evaluate.reproduce import _success_on_first
+
+    rows = [{"episode": k, "seed": 100000 + k, "success": ok} for k, ok in enumerate([True, False, True, True])]
+    write_csv(list(reversed(rows)), tmp_path / "eval" / "nominal" / "episodes.csv")
+    assert _success_on_first(tmp_path, "nominal", 2) == 0.5  # episodes 0 and 1, whatever the row order
+    assert _success_on_first(tmp_path, "nominal", 4) == 0.75

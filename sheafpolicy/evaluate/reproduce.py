@@ -24,6 +24,7 @@ on a rerun; an interrupted training resumes from its newest checkpoint.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import sys
@@ -79,6 +80,17 @@ def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str
     write_csv(rows, out / "episodes.csv")
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _success_on_first(run_dir: Path, name: str, episodes: int) -> float:
+    """Success rate over the first ``episodes`` episodes of evaluation ``name``.
+
+    Episode ``k`` starts from seed ``EVAL_SEED + k`` in every evaluation, so this is the
+    fault-free rate on the start states a fault sweep's points use.
+    """
+    with open(run_dir / "eval" / name / "episodes.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes]
+    return sum(r["success"] == "True" for r in rows) / len(rows)
 
 
 def _mean_std(values: list[float]) -> str:
@@ -178,14 +190,14 @@ def _write_results(out: Path, args: argparse.Namespace, results: dict, condition
         lines += [f"## {name}", "", "```", _table(results, name), "```", ""]
     lines += ["figures: " + ", ".join(str(f.relative_to(out)) for f in figures), ""]
     if args.robustness:
-        lines += [f"Fault sweeps: {args.robustness_episodes} episodes per seed and severity; severity 0 is the nominal "
-                  f"evaluation ({args.episodes} episodes).", ""]
+        lines += [f"Fault sweeps: success rate, mean over seeds, on {args.robustness_episodes} episodes per seed and "
+                  f"severity; severity 0 is the fault-free evaluation on the same {args.robustness_episodes} start states.", ""]
         for sweep, (xlabel, points) in SWEEPS.items():
             curves = {}
             for method, seeds in results.items():
                 if method not in ROBUSTNESS_METHODS:
                     continue
-                nominal = [s["eval"]["nominal"]["success_mean"] for s in seeds.values()]
+                nominal = [_success_on_first(out / method / f"seed_{k}", "nominal", args.robustness_episodes) for k in seeds]
                 curve = [(0.0, sum(nominal) / len(nominal))]
                 for severity, _ in points:
                     vals = [s["eval"][f"{sweep}_{severity}"]["success_mean"] for s in seeds.values()]
