@@ -180,8 +180,9 @@ def _print_report(out, budget, summaries, timings, figure, video, embeddings) ->
           f"(collect {timings['collect']:.0f} s, train {timings['train']:.0f} s, evaluate {timings['evaluate']:.0f} s).")
     print("For scale: every episode starts with the block 10-16 cm from its goal, so a policy that has learned")
     print("nothing ends with a position error of about 0.13 m; the expert succeeds in every demonstration.")
-    print("A demo-sized budget: expect low and noisy success rates. The full protocol (every method, 3 seeds,")
-    print("50 episodes each) is `sheafpolicy reproduce --task pusht2`; see docs/results.md.")
+    print("A demo-sized budget: expect low and noisy success rates. Every method at this budget, 3 seeds x 50")
+    print("episodes each (`sheafpolicy reproduce --task pusht2`), measured NDDP at 17% and LatentToM at 14%:")
+    print("no difference between them. See docs/results.md.")
     print()
     print(f"figure (training curves + success): {figure}")
     if video is not None:
