@@ -9,6 +9,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from sheafpolicy.evaluate.report import mean_std  # noqa: E402
 from sheafpolicy.train.metrics import read_metrics  # noqa: E402
 
 __all__ = ["plot_demo", "plot_frame_strip", "plot_success_by_method", "plot_success_vs_severity", "plot_training_curves"]
@@ -76,10 +77,10 @@ def plot_success_by_method(success: dict[str, dict[str, list[float]]], path: str
             rates = [100 * r for r in success[condition].get(method, [])]
             if not rates:
                 continue
-            mean = sum(rates) / len(rates)
+            mean, std = mean_std(rates)
             xs.append(i + (k - (len(conditions) - 1) / 2) * width)
             means.append(mean)
-            stds.append((sum((r - mean) ** 2 for r in rates) / max(1, len(rates) - 1)) ** 0.5)
+            stds.append(std)
             ax.scatter([xs[-1]] * len(rates), rates, color="k", s=8, zorder=3)
         ax.bar(xs, means, width, yerr=stds, capsize=3, label=condition)
     ax.set_xticks(range(len(methods)), methods)

@@ -11,7 +11,7 @@ from typing import Any
 
 from sheafpolicy.train.checkpoint import atomic_write_text
 
-__all__ = ["METRIC_LABELS", "format_table", "summarize", "write_csv"]
+__all__ = ["METRIC_LABELS", "format_table", "mean_std", "summarize", "write_csv"]
 
 #: metric -> (label, shown as a percentage); the tables show the ones the task reports, in this order.
 METRIC_LABELS = {
@@ -44,7 +44,8 @@ def write_csv(rows: list[dict[str, Any]], path: str | Path) -> None:
     atomic_write_text(Path(path), buffer.getvalue())
 
 
-def _mean_std(values: list[float]) -> tuple[float, float]:
+def mean_std(values: list[float]) -> tuple[float, float]:
+    """Mean and sample std (``n - 1``; 0 for one value)."""
     mean = sum(values) / len(values)
     var = sum((v - mean) ** 2 for v in values) / max(1, len(values) - 1)
     return mean, math.sqrt(var)
@@ -61,7 +62,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     metrics = [k for k, v in rows[0].items() if isinstance(v, (bool, int, float)) and k not in BOOKKEEPING]
     for metric in metrics:
         values = [float(r[metric]) for r in rows if metric in r]
-        summary[f"{metric}_mean"], summary[f"{metric}_std"] = _mean_std(values)
+        summary[f"{metric}_mean"], summary[f"{metric}_std"] = mean_std(values)
     summary["outcomes"] = dict(sorted(Counter(str(r["outcome"]) for r in rows).items()))
     return summary
 

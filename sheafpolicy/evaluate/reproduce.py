@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
-from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
+from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import load_config
 
@@ -93,12 +92,10 @@ def _success_on_first(run_dir: Path, name: str, episodes: int) -> float:
     return sum(r["success"] == "True" for r in rows) / len(rows)
 
 
-def _mean_std(values: list[float]) -> str:
+def _format_mean_std(values: list[float]) -> str:
     if not values:
         return "-"
-    mean = sum(values) / len(values)
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / max(1, len(values) - 1))
-    return f"{mean:.3f} +- {std:.3f}"
+    return "{:.3f} +- {:.3f}".format(*mean_std(values))
 
 
 def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str:
@@ -114,8 +111,8 @@ def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str
         for s in summaries:
             for k, v in s["outcomes"].items():
                 outcomes[k] = outcomes.get(k, 0) + v
-        cells = [_mean_std([s[f"{m}_mean"] for s in summaries if f"{m}_mean" in s]) for m, _ in metrics]
-        train_s = _mean_std([s["train_seconds"] for s in seeds.values() if s.get("train_seconds")])
+        cells = [_format_mean_std([s[f"{m}_mean"] for s in summaries if f"{m}_mean" in s]) for m, _ in metrics]
+        train_s = _format_mean_std([s["train_seconds"] for s in seeds.values() if s.get("train_seconds")])
         rows.append([method, len(summaries), *cells, ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())), train_s])
     return format_table(header, rows)
 
