@@ -65,6 +65,9 @@ class ArmGeometry:
         return np.array([r * np.cos(q[0]), r * np.sin(q[0]), z])
 
 
+#: joint damping (N m s / rad) under the stiff joint servos
+JOINT_DAMPING = (2.0, 2.0, 1.5, 1.0)
+
 #: wrist-camera placements (pos, xyaxes in the wrist frame) for a tool that points down / is level.
 WRIST_CAMERA_DOWN = ("0 0 -0.06", "0 -1 0 -0.7 0 0.7")
 WRIST_CAMERA_LEVEL = ("-0.02 0 0.05", "0 -1 0 0.7 0 0.7")
@@ -77,6 +80,7 @@ def arm_xml(
     rgba: str,
     attachment: str = "",
     wrist_camera: tuple[str, str] = WRIST_CAMERA_DOWN,
+    damping: tuple[float, float, float, float] = JOINT_DAMPING,
 ) -> str:
     """MJCF for arm ``index`` with its base at ``(x, y, yaw)``; ``attachment`` goes at the tool tip.
 
@@ -92,16 +96,16 @@ def arm_xml(
     <body name="{p}/base" pos="{x:.4f} {y:.4f} 0" euler="0 0 {yaw:.5f}">
       <geom type="cylinder" size="0.05 {h / 2:.4f}" pos="0 0 {h / 2:.4f}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>
       <body name="{p}/l1" pos="0 0 {h:.4f}" gravcomp="1">
-        <joint name="{p}/j0" type="hinge" axis="0 0 1" damping="2" armature="0.02"/>
+        <joint name="{p}/j0" type="hinge" axis="0 0 1" damping="{damping[0]}" armature="0.02"/>
         <geom type="sphere" size="{r * 1.6:.4f}" {g}/>
         <body name="{p}/l2" gravcomp="1">
-          <joint name="{p}/j1" type="hinge" axis="0 1 0" damping="2" armature="0.02"/>
+          <joint name="{p}/j1" type="hinge" axis="0 1 0" damping="{damping[1]}" armature="0.02"/>
           <geom type="capsule" fromto="0 0 0 {geom.upper:.4f} 0 0" size="{r:.4f}" {g}/>
           <body name="{p}/l3" pos="{geom.upper:.4f} 0 0" gravcomp="1">
-            <joint name="{p}/j2" type="hinge" axis="0 1 0" damping="1.5" armature="0.02"/>
+            <joint name="{p}/j2" type="hinge" axis="0 1 0" damping="{damping[2]}" armature="0.02"/>
             <geom type="capsule" fromto="0 0 0 {geom.forearm:.4f} 0 0" size="{r * 0.85:.4f}" {g}/>
             <body name="{p}/l4" pos="{geom.forearm:.4f} 0 0" gravcomp="1">
-              <joint name="{p}/j3" type="hinge" axis="0 1 0" damping="1" armature="0.02"/>
+              <joint name="{p}/j3" type="hinge" axis="0 1 0" damping="{damping[3]}" armature="0.02"/>
               <geom type="capsule" fromto="0 0 0 {geom.tool:.4f} 0 0" size="{tr:.4f}" {g} friction="0.9 0.005 0.0001" priority="1"/>
               <site name="{p}/tip" pos="{geom.tool:.4f} 0 0" size="0.006"/>
               <camera name="{p}/wrist" pos="{wrist_camera[0]}" xyaxes="{wrist_camera[1]}" fovy="75"/>
@@ -111,6 +115,58 @@ def arm_xml(
         </body>
       </body>
     </body>"""
+
+
+@dataclass(frozen=True)
+class TipServo:
+    """Compliant Cartesian actuation of the tool tip, instead of stiff joint servos.
+
+    Per arm, three position actuators on the tip site against the world frame (MuJoCo's site
+    transmission with a ``refsite``) and one on the tool elevation (a fixed tendon
+    ``-(q1 + q2 + q3)``). In the horizontal plane the tip is a spring-damper towards its
+    command with a force limit::
+
+        f_xy = clip(kp_xy (x_cmd - x_tip) - kv_xy v_tip, -force_xy, force_xy)     (per axis, N)
+
+    while height and elevation are held stiffly. Contact forces and friction then decide how a
+    pushed object moves, and one arm's force is bounded.
+    """
+
+    kp_xy: float = 60.0
+    kv_xy: float = 8.0
+    force_xy: float = 4.0
+    kp_z: float = 3000.0
+    kv_z: float = 60.0
+    kp_elevation: float = 300.0
+    kv_elevation: float = 6.0
+    #: joint damping under the tip servos (small: ``kv_xy`` damps the tip)
+    joint_damping: tuple[float, float, float, float] = (0.05, 0.05, 0.05, 0.05)
+
+
+#: the world-frame reference site of the tip servos (in the scene's worldbody)
+WORLD_REFERENCE_SITE = "world_reference"
+
+
+def elevation_tendon_xml(index: int) -> str:
+    """Fixed tendon ``arm{i}/elevation`` whose length is the tool elevation ``-(q1 + q2 + q3)``."""
+    p = f"arm{index}"
+    joints = "".join(f'<joint joint="{p}/j{j}" coef="-1"/>' for j in (1, 2, 3))
+    return f'<fixed name="{p}/elevation">{joints}</fixed>'
+
+
+def tip_servo_actuators_xml(index: int, servo: TipServo) -> str:
+    """Actuators ``arm{i}/a0..a3``: tip x, y, z (world frame) and tool elevation (see :class:`TipServo`)."""
+    p = f"arm{index}"
+    out = []
+    for j, gear in enumerate(("1 0 0 0 0 0", "0 1 0 0 0 0")):
+        out.append(f'<position name="{p}/a{j}" site="{p}/tip" refsite="{WORLD_REFERENCE_SITE}" gear="{gear}" '
+                   f'kp="{servo.kp_xy}" kv="{servo.kv_xy}" forcerange="{-servo.force_xy} {servo.force_xy}" '
+                   f'ctrlrange="-5 5"/>')
+    out.append(f'<position name="{p}/a2" site="{p}/tip" refsite="{WORLD_REFERENCE_SITE}" gear="0 0 1 0 0 0" '
+               f'kp="{servo.kp_z}" kv="{servo.kv_z}" ctrlrange="-5 5"/>')
+    out.append(f'<position name="{p}/a3" tendon="{p}/elevation" kp="{servo.kp_elevation}" '
+               f'kv="{servo.kv_elevation}" ctrlrange="-6.3 6.3"/>')
+    return "\n".join(out)
 
 
 def arm_actuators_xml(index: int) -> str:

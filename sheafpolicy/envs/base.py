@@ -16,7 +16,12 @@ Observation of agent ``arm{i}`` (a flat dict, see docs/architecture.md):
 With ``con_view="local"`` points and angles are expressed in the agent's base frame,
 Gaussian noise of std ``con_noise`` is added to ``con/state`` and with probability
 ``con_dropout`` per step the agent's consensus view is stale (repeats its last value).
-Actions are in the same frame as the observation.
+Actions are in the same frame as the observation. Each arm has a *command* ``(x, y, z, tilt)``
+(tool-tip target and tool elevation) that its servos track; a task moves some of its components
+(``ACTUATED``). ``action_mode="delta"`` (default): an action in ``[-1, 1]`` moves the command by
+``MAX_STEP`` per unit; ``"absolute"``: the action is the commanded components themselves (metres,
+radians). Either way the command is kept within ``COMMAND_LOW..COMMAND_HIGH`` and within
+``WINDUP`` of the measured tip (no wind-up when an arm is blocked).
 """
 
 from __future__ import annotations
@@ -32,17 +37,39 @@ from sheafpolicy.envs.scene import Scene, SceneSpec
 
 OBS_MODES = ("state", "rgb", "both")
 CON_VIEWS = ("shared", "local")
+ACTION_MODES = ("delta", "absolute")
+
+
+def check_option(name: str, value, *, integer: bool = False, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False):
+    """``value`` as an int or float, or a ``ValueError`` that names the option and its allowed range.
+
+    ``low``/``high`` bound it (open bounds with ``low_open``/``high_open``); NaN and infinities are refused.
+    """
+    bounds = (f"{'(' if low_open else '['}{'-inf' if low is None else low}, "
+              f"{'inf' if high is None else high}{')' if high_open else ']'}")
+    kind = "an integer" if integer else "a number"
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be {kind} in {bounds}, got {value!r}")
+    if integer and float(value) != int(value):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    v = int(value) if integer else float(value)
+    if not np.isfinite(v) or (low is not None and (v <= low if low_open else v < low)) or (
+            high is not None and (v >= high if high_open else v > high)):
+        raise ValueError(f"{name} must be {kind} in {bounds}, got {value!r}")
+    return v
 
 
 @dataclass
 class Field:
-    """One piece of the consensus state: ``kind`` is "point2", "point3", "yaw" or "scalar"."""
+    """One piece of an observed state: ``kind`` is "point2", "point3" (positions), "vector2" (a planar
+    direction or displacement: rotated into a local frame, not moved), "yaw" or "scalar"."""
 
     kind: str
     value: np.ndarray | float
 
     def size(self) -> int:
-        return {"point2": 2, "point3": 3, "yaw": 2}.get(self.kind, int(np.size(self.value)))
+        return {"point2": 2, "point3": 3, "vector2": 2, "yaw": 2}.get(self.kind, int(np.size(self.value)))
 
 
 def express(fields: list[Field], origin: tuple[float, float, float]) -> np.ndarray:
@@ -55,6 +82,8 @@ def express(fields: list[Field], origin: tuple[float, float, float]) -> np.ndarr
         if f.kind in ("point2", "point3"):
             dx, dy = v[0] - x0, v[1] - y0
             out += [c * dx + s * dy, -s * dx + c * dy] + list(v[2:3])
+        elif f.kind == "vector2":
+            out += [c * v[0] + s * v[1], -s * v[0] + c * v[1]]
         elif f.kind == "yaw":
             out += [np.cos(v - yaw0), np.sin(v - yaw0)]
         elif f.kind == "scalar":
@@ -69,12 +98,20 @@ def wrap_angle(a):
 
 
 class MultiArmEnv(ParallelEnv):
-    """Base class; subclasses set ``name``, ``action_dim`` and implement the task hooks."""
+    """Base class; subclasses set ``name``, ``ACTUATED`` (and the command constants) and implement the task hooks."""
 
     name = "multiarm"
-    action_dim = 2
     control_hz = 10
     default_max_steps = 150
+    #: indices into the command ``(x, y, z, tilt)`` that an action moves
+    ACTUATED: tuple[int, ...] = (0, 1, 2)
+    #: command change per control step at |action| = 1 (m, m, m, rad)
+    MAX_STEP = np.array([0.02, 0.02, 0.02, 0.25])
+    #: the command stays this close to the measured tip (m; tilt: 5x this in rad)
+    WINDUP = 0.04
+    #: bounds of the command in the world frame (m, m, m, rad)
+    COMMAND_LOW = np.array([-0.6, -0.6, 0.02, -2.4])
+    COMMAND_HIGH = np.array([0.6, 0.6, 0.45, 0.3])
 
     def __init__(
         self,
@@ -88,25 +125,35 @@ class MultiArmEnv(ParallelEnv):
         max_steps: int | None = None,
         seed: int | None = None,
         render_mode: str = "rgb_array",
+        action_mode: str = "delta",
     ):
-        if obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
-        if con_view not in CON_VIEWS:
-            raise ValueError(f"con_view must be one of {CON_VIEWS}, got {con_view!r}")
-        if con_noise < 0 or not 0 <= con_dropout < 1:
-            raise ValueError(f"need con_noise >= 0 and 0 <= con_dropout < 1, got {con_noise}, {con_dropout}")
+        for name, value, allowed in (("obs_mode", obs_mode, OBS_MODES), ("con_view", con_view, CON_VIEWS),
+                                     ("action_mode", action_mode, ACTION_MODES), ("render_mode", render_mode,
+                                                                                 ("rgb_array",))):
+            if value not in allowed:
+                raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
+        con_noise = check_option("con_noise", con_noise, low=0.0)
+        con_dropout = check_option("con_dropout", con_dropout, low=0.0, high=1.0, high_open=True)
         if con_view == "shared" and (con_noise > 0 or con_dropout > 0):
             raise ValueError("con_noise / con_dropout make each agent's view differ: use con_view='local'")
-        self.n_arms = n_arms
-        self.base_options = dict(n_arms=n_arms, obs_mode=obs_mode, con_view=con_view, con_noise=float(con_noise),
-                                 con_dropout=float(con_dropout), image_size=int(image_size),
-                                 max_steps=int(max_steps or self.default_max_steps))
-        self.obs_mode, self.con_view = obs_mode, con_view
-        self.con_noise, self.con_dropout = float(con_noise), float(con_dropout)
-        self.image_size, self.render_size = int(image_size), tuple(render_size)
-        self.max_steps = int(max_steps or self.default_max_steps)
+        image_size = check_option("image_size", image_size, integer=True, low=8, high=1024)
+        max_steps = self.default_max_steps if max_steps is None else check_option(
+            "max_steps", max_steps, integer=True, low=1)
+        if seed is not None:
+            seed = check_option("seed", seed, integer=True, low=0)
+        if (not isinstance(render_size, (tuple, list)) or len(render_size) != 2
+                or not all(isinstance(v, (int, np.integer)) and 8 <= v <= 4096 for v in render_size)):
+            raise ValueError(f"render_size must be (height, width) in pixels, got {render_size!r}")
+        self.n_arms = check_option("n_arms", n_arms, integer=True, low=1)
+        self.obs_mode, self.con_view, self.action_mode = obs_mode, con_view, action_mode
+        self.con_noise, self.con_dropout = con_noise, con_dropout
+        self.image_size, self.render_size = image_size, tuple(int(v) for v in render_size)
+        self.max_steps = max_steps
+        self.base_options = dict(n_arms=self.n_arms, obs_mode=obs_mode, con_view=con_view, con_noise=con_noise,
+                                 con_dropout=con_dropout, image_size=image_size, max_steps=max_steps,
+                                 action_mode=action_mode)
         self.render_mode = render_mode
-        self.possible_agents = [f"arm{i}" for i in range(n_arms)]
+        self.possible_agents = [f"arm{i}" for i in range(self.n_arms)]
         self.agents: list[str] = []
         spec = self.scene_spec()
         spec.image_size = self.image_size
@@ -116,10 +163,17 @@ class MultiArmEnv(ParallelEnv):
         self._rng = np.random.default_rng(seed)
         self._last_con: dict[int, dict[str, np.ndarray]] = {}
         self._obs_spaces: dict[str, gymnasium.spaces.Dict] = {}
+        self._action_spaces: dict[str, gymnasium.spaces.Box] = {}
+        self.targets = np.zeros((self.n_arms, 4))
         self.t = 0
         self._placed = False
+        self._reset_called = False
 
     task_options: dict = {}
+
+    @property
+    def action_dim(self) -> int:
+        return len(self.ACTUATED)
 
     @property
     def config(self) -> dict:
@@ -137,11 +191,7 @@ class MultiArmEnv(ParallelEnv):
         raise NotImplementedError
 
     def reset_task(self, rng: np.random.Generator) -> None:
-        """Place arms and objects (``self.scene.data`` is freshly reset)."""
-        raise NotImplementedError
-
-    def apply_action(self, arm: int, action_world: np.ndarray) -> None:
-        """Turn an action (world frame, clipped to [-1, 1]) into servo targets."""
+        """Place arms and objects (``self.scene.data`` is freshly reset); the commands start at the arms' poses."""
         raise NotImplementedError
 
     def ego_state(self, arm: int) -> list[Field]:
@@ -164,51 +214,69 @@ class MultiArmEnv(ParallelEnv):
     def reward(self) -> float:
         raise NotImplementedError
 
-    #: the commanded tip stays this close to the measured one (no wind-up when blocked)
-    WINDUP = 0.04
-
-    def integrate_target(self, arm: int, delta_tip: np.ndarray, delta_tilt: float = 0.0,
-                         tilt_range: tuple[float, float] = (-2.4, 0.3)) -> None:
-        """Move arm ``arm``'s commanded ``(tip, tilt)`` in ``self.targets`` by the deltas and command it.
-
-        Integrating the command (instead of adding to the measured tip) keeps a loaded arm
-        from sagging step by step; the command is held within ``WINDUP`` of the measured tip.
-        """
+    # -- commands ------------------------------------------------------------------------
+    def set_command(self, arm: int, command: np.ndarray) -> None:
+        """Clamp ``command (x, y, z, tilt)`` (world) to the bounds and the wind-up limit, store and send it."""
         tip = self.scene.data.site_xpos[self.scene.tip_ids[arm]]
-        target = np.clip(self.targets[arm][:3] + delta_tip, tip - self.WINDUP, tip + self.WINDUP)
-        target[2] = np.clip(target[2], 0.02, 0.45)
         tilt = self.scene.tool_elevation(arm)
-        tilt = np.clip(self.targets[arm][3] + delta_tilt, tilt - 5 * self.WINDUP, tilt + 5 * self.WINDUP)
-        self.targets[arm] = np.array([*target, np.clip(tilt, *tilt_range)])
-        self.scene.command_arm(arm, target, self.targets[arm][3])
+        measured = np.array([*tip, tilt])
+        reach = np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
+        cmd = np.clip(np.clip(command, measured - reach, measured + reach), self.COMMAND_LOW, self.COMMAND_HIGH)
+        self.targets[arm] = cmd
+        self.scene.command_arm(arm, cmd[:3], cmd[3])
+
+    def apply_action(self, arm: int, action_world: np.ndarray) -> None:
+        """Move arm ``arm``'s command by a world-frame action (already checked and clipped)."""
+        cmd = self.targets[arm].copy()
+        idx = list(self.ACTUATED)
+        cmd[idx] = cmd[idx] + self.MAX_STEP[idx] * action_world if self.action_mode == "delta" else action_world
+        self.set_command(arm, cmd)
 
     # -- frames --------------------------------------------------------------------------
     def frame(self, arm: int) -> tuple[float, float, float]:
         """Origin ``(x, y, yaw)`` of the frame arm ``arm`` observes and acts in."""
         return tuple(self.scene.base_pose[arm]) if self.con_view == "local" else (0.0, 0.0, 0.0)
 
-    def action_to_world(self, arm: int, action: np.ndarray) -> np.ndarray:
-        yaw = self.frame(arm)[2]
-        a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0).copy()
-        c, s = np.cos(yaw), np.sin(yaw)
+    def _to_frame(self, arm: int, a: np.ndarray, inverse: bool) -> np.ndarray:
+        """Rotate (delta) or move (absolute) the action's x, y between the world and ``arm``'s frame."""
+        x0, y0, yaw = self.frame(arm)
+        a = np.asarray(a, dtype=float).copy()
+        c, s = np.cos(yaw), np.sin(-yaw if inverse else yaw)
+        absolute = self.action_mode == "absolute"
+        if inverse and absolute:
+            a[0], a[1] = a[0] - x0, a[1] - y0
         a[0], a[1] = c * a[0] - s * a[1], s * a[0] + c * a[1]
+        if not inverse and absolute:
+            a[0], a[1] = a[0] + x0, a[1] + y0
         return a
 
-    def action_from_world(self, arm: int, action_world: np.ndarray) -> np.ndarray:
-        """Inverse of :meth:`action_to_world` (what an expert computing in the world frame emits)."""
-        yaw = self.frame(arm)[2]
-        a = np.asarray(action_world, dtype=float).copy()
-        c, s = np.cos(yaw), np.sin(yaw)
-        a[0], a[1] = c * a[0] + s * a[1], -s * a[0] + c * a[1]
-        return np.clip(a, -1.0, 1.0).astype(np.float32)
+    def action_to_world(self, arm: int, action: np.ndarray) -> np.ndarray:
+        """An agent's action (its own frame) as a world-frame action, clipped to the action space."""
+        space = self.action_space(self.possible_agents[arm])
+        return self._to_frame(arm, np.clip(np.asarray(action, dtype=float), space.low, space.high), inverse=False)
+
+    def action_from_world(self, arm: int, delta_world: np.ndarray) -> np.ndarray:
+        """The action (arm's frame, this env's ``action_mode``) that moves arm ``arm``'s command by
+        ``MAX_STEP * delta_world`` (world frame, unitless, clipped to [-1, 1]): what an expert emits."""
+        delta = np.clip(np.asarray(delta_world, dtype=float), -1.0, 1.0)
+        if self.action_mode == "absolute":
+            idx = list(self.ACTUATED)
+            delta = self.targets[arm][idx] + self.MAX_STEP[idx] * delta
+        space = self.action_space(self.possible_agents[arm])
+        return np.clip(self._to_frame(arm, delta, inverse=True), space.low, space.high).astype(np.float32)
+
+    def hold_action(self, agent: str) -> np.ndarray:
+        """The action that keeps ``agent``'s command where it is now."""
+        return self.action_from_world(self._index(agent), np.zeros(self.action_dim))
 
     # -- spaces ----------------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Dict:
-        i = self._index(agent)
+        self._index(agent)
         if agent in self._obs_spaces:
             return self._obs_spaces[agent]
         if not self._placed:  # before the first reset: any valid state gives the shapes
             self._place(np.random.default_rng(0))
+        i = self._index(agent)
         spaces = {"ego/eef": gymnasium.spaces.Box(-np.inf, np.inf, (sum(f.size() for f in self.ego_state(i)),), np.float32)}
         img = gymnasium.spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
         if self.obs_mode in ("rgb", "both"):
@@ -221,8 +289,20 @@ class MultiArmEnv(ParallelEnv):
         return self._obs_spaces[agent]
 
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        self._index(agent)
-        return gymnasium.spaces.Box(-1.0, 1.0, (self.action_dim,), np.float32)
+        """``[-1, 1]^A`` (delta) or the command bounds in the agent's frame (absolute); one object per agent."""
+        i = self._index(agent)
+        if agent not in self._action_spaces:
+            idx = list(self.ACTUATED)
+            if self.action_mode == "delta":
+                low, high = -np.ones(len(idx)), np.ones(len(idx))
+            else:  # the box around the world bounds' corners, seen from the agent's frame
+                lo, hi = self.COMMAND_LOW[idx], self.COMMAND_HIGH[idx]
+                corners = np.array(np.meshgrid(*[[lo[k], hi[k]] for k in range(len(idx))])).reshape(len(idx), -1).T
+                local = np.array([self._to_frame(i, c, inverse=True) for c in corners])
+                low, high = local.min(0), local.max(0)
+            self._action_spaces[agent] = gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32),
+                                                              dtype=np.float32)
+        return self._action_spaces[agent]
 
     def _index(self, agent: str) -> int:
         if agent not in self.possible_agents:
@@ -232,8 +312,9 @@ class MultiArmEnv(ParallelEnv):
     # -- API ---------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
+            self._rng = np.random.default_rng(check_option("seed", seed, integer=True, low=0))
         self._place(self._rng)
+        self._reset_called = True
         self.agents = list(self.possible_agents)
         return self._observe(), {a: self.metrics() for a in self.agents}
 
@@ -241,26 +322,42 @@ class MultiArmEnv(ParallelEnv):
         mujoco.mj_resetData(self.scene.model, self.scene.data)
         self.reset_task(rng)
         mujoco.mj_forward(self.scene.model, self.scene.data)
+        tips = self.scene.tips()
+        self.targets = np.array([[*tips[i], self.scene.tool_elevation(i)] for i in range(self.n_arms)])
         self.t = 0
         self._last_con = {}
         self.arm_collision = False
         self.update_metrics()
         self._placed = True
 
-    def step(self, actions: dict):
-        if not self.agents:
-            raise RuntimeError("step() called on a finished episode; call reset()")
+    def _checked_actions(self, actions) -> dict[str, np.ndarray]:
+        """Every live agent's action as a float array, or a ``ValueError`` before any is applied."""
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
         missing = set(self.agents) - set(actions)
         if missing:
             raise ValueError(f"missing actions for {sorted(missing)}")
-        m, d = self.scene.model, self.scene.data
-        ctrl_start = d.ctrl.copy()
+        unknown = set(actions) - set(self.agents)
+        if unknown:
+            raise ValueError(f"actions for agents that are not live: {sorted(map(str, unknown))}; "
+                             f"live agents are {self.agents}")
+        checked = {}
         for agent in self.agents:
             a = np.asarray(actions[agent], dtype=float)
             if a.shape != (self.action_dim,):
                 raise ValueError(f"action of {agent} must have shape ({self.action_dim},), got {a.shape}")
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"action of {agent} is not finite: {a}")
+            checked[agent] = a
+        return checked
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        checked = self._checked_actions(actions)
+        m, d = self.scene.model, self.scene.data
+        ctrl_start = d.ctrl.copy()
+        for agent, a in checked.items():
             i = self._index(agent)
             self.apply_action(i, self.action_to_world(i, a))
         # Servo targets move linearly over the control period (no stop-and-go kicks).
@@ -285,6 +382,8 @@ class MultiArmEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         """Centralized view (CDP baseline): every arm's ego state and the world-frame scene state."""
+        if not self._reset_called:
+            raise RuntimeError("state() called before reset(); call reset() first")
         ego = [express(self.ego_state(i), (0.0, 0.0, 0.0)) for i in range(self.n_arms)]
         return np.concatenate(ego + [express(self.con_fields(), (0.0, 0.0, 0.0))])
 

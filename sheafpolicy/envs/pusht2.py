@@ -1,65 +1,78 @@
-"""``pusht2``: two arms push a T-block to a goal position while keeping its initial yaw.
+"""``pusht2``: two compliant arms push a heavy T-block to a goal while keeping its initial yaw.
 
-Two arms stand side by side at the near edge; their tools point down and slide at a fixed
-height.  The goal is a translation of the T (goal yaw = initial yaw).  Metrics per step:
-position error, yaw error against the initial yaw (max over the episode and final),
-coverage of the goal T and arm-arm collision.  ``friction="asymmetric"`` gives the left
-and right halves of the T's underside different friction (the paper's OOD case).
+Two arms stand side by side at the near edge; their tools point down and slide 2 cm above the
+table. The tips are compliant, force-limited Cartesian servos (:class:`~sheafpolicy.envs.arm.TipServo`):
+a spring of stiffness ``kp_xy`` towards the commanded tip, at most ``force_xy`` newtons per axis.
+The T (``t_mass`` kg, uniform density) needs more force than one arm has (``T_MASS * g * mu``
+against ``force_xy``), so it only moves when both arms push; how it turns depends on where and
+how hard each arm pushes and on the friction under it. ``friction="asymmetric"`` gives the two
+halves of the table (``x < 0`` and ``x > 0``) different friction (the paper's out-of-distribution
+case: the block looks the same but turns towards the rougher side under equal pushes).
 
-Success: position error <= ``POS_TOL``, final yaw error <= ``YAW_TOL``, max yaw error over
-the episode <= ``MAX_YAW_TOL`` and no arm-arm contact.  The episode terminates as soon as
-position and yaw are within tolerance.
+The goal is a translation of the T (goal yaw = initial yaw). Start poses: the T's bar faces the
+arms, faces away from them, or is turned sideways (yaw 0, 90, 180 or 270 degrees, give or take
+``YAW_SPREAD``), and the goal lies along the T's axis nearest "away from the arms".
+
+Success: position error <= ``POS_TOL``, final yaw error <= ``YAW_TOL``, max yaw error over the
+episode <= ``MAX_YAW_TOL`` and no arm-arm contact. The episode terminates as soon as position and
+yaw are within tolerance.
 """
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+from scipy.optimize import lsq_linear
 
-from sheafpolicy.envs.arm import OBJECT_BITS
-from sheafpolicy.envs.base import Field, MultiArmEnv, wrap_angle
+from sheafpolicy.envs.arm import OBJECT_BITS, TABLE_BITS, TipServo
+from sheafpolicy.envs.base import Field, MultiArmEnv, check_option, wrap_angle
 from sheafpolicy.envs.scene import SceneSpec
 
 POS_TOL = 0.015
 YAW_TOL = np.deg2rad(5.0)
 MAX_YAW_TOL = np.deg2rad(15.0)
 TIP_HEIGHT = 0.02
-MAX_STEP = 0.02  # metres of tip motion per control step at |action| = 1
+GRAVITY = 9.81
 
 # T geometry in its own frame (origin at the centre of mass): two rectangles (cx, cy, hx, hy).
 _BAR = (0.0, 0.0343, 0.08, 0.02)
 _STEM = (0.0, -0.0457, 0.02, 0.06)
 T_HALF_HEIGHT = 0.015
+#: the T's own friction; below every table value, so the table decides (MuJoCo takes the larger of a pair)
+T_FRICTION = 0.02
 HEADING_SPREAD = np.deg2rad(10.0)
 YAW_SPREAD = np.deg2rad(25.0)
 AWAY_FROM_ARMS = np.array([0.0, 1.0])
-#: lateral positions (T frame x) of the two contact lines for a push along the T's local
-#: +-y axis: the rays meet the flat bar faces (beside the stem, or its top face).
-_CONTACT_LINES = (-0.05, 0.05)
 T_GROUP = 2
+#: the arms' tip servos: soft enough that friction and the push point decide how the T turns
+PUSHER = TipServo(kp_xy=60.0, kv_xy=4.0, force_xy=4.5)
 
 
-def t_block_xml(friction_left: float, friction_right: float, mass: float = 0.2) -> str:
-    """Free T body ``tblock`` from four boxes: left/right halves of bar and stem."""
+def t_block_xml(mass: float) -> str:
+    """Free T body ``tblock`` of uniform density from two boxes, and its goal outline ``tgoal``."""
     ct, ca = OBJECT_BITS
-    boxes = []
-    for cx, cy, hx, hy in (_BAR, _STEM):
-        for side, mu in ((-1, friction_left), (1, friction_right)):
-            boxes.append(
-                f'<geom type="box" pos="{cx + side * hx / 2:.4f} {cy:.4f} 0" size="{hx / 2:.4f} {hy:.4f} {T_HALF_HEIGHT}" '
-                f'friction="{mu} 0.005 0.0001" group="{T_GROUP}" contype="{ct}" conaffinity="{ca}" '
-                f'mass="{mass / 4:.4f}" rgba="0.55 0.6 0.7 1"/>'
-            )
-    goal = []
-    for cx, cy, hx, hy in (_BAR, _STEM):
-        goal.append(
-            f'<geom type="box" pos="{cx:.4f} {cy:.4f} 0.0005" size="{hx:.4f} {hy:.4f} 0.0005" '
-            f'contype="0" conaffinity="0" rgba="0.2 0.8 0.3 0.45"/>'
-        )
+    area = sum(hx * hy for _, _, hx, hy in (_BAR, _STEM))
+    boxes = "".join(
+        f'<geom type="box" pos="{cx:.4f} {cy:.4f} 0" size="{hx:.4f} {hy:.4f} {T_HALF_HEIGHT}" '
+        f'friction="{T_FRICTION} 0.005 0.0001" group="{T_GROUP}" contype="{ct}" conaffinity="{ca}" '
+        f'mass="{mass * hx * hy / area:.5f}" rgba="0.55 0.6 0.7 1"/>'
+        for cx, cy, hx, hy in (_BAR, _STEM))
+    goal = "".join(
+        f'<geom type="box" pos="{cx:.4f} {cy:.4f} 0.0005" size="{hx:.4f} {hy:.4f} 0.0005" '
+        f'contype="0" conaffinity="0" rgba="0.2 0.8 0.3 0.45"/>' for cx, cy, hx, hy in (_BAR, _STEM))
     return (
-        f'<body name="tblock" pos="0 0 {T_HALF_HEIGHT}"><freejoint name="tblock"/>{"".join(boxes)}</body>'
-        f'<body name="tgoal" mocap="true" pos="0 0 0">{"".join(goal)}</body>'
+        f'<body name="tblock" pos="0 0 {T_HALF_HEIGHT}"><freejoint name="tblock"/>{boxes}</body>'
+        f'<body name="tgoal" mocap="true" pos="0 0 0">{goal}</body>'
     )
+
+
+def table_xml(mu_left: float, mu_right: float, half: float = 0.5) -> str:
+    """The table as two halves, ``x < 0`` with friction ``mu_left`` and ``x > 0`` with ``mu_right``."""
+    ct, ca = TABLE_BITS
+    return "".join(
+        f'<geom name="table_{side}" type="box" size="{half / 2} {half} 0.02" pos="{sign * half / 2} 0 -0.02" '
+        f'material="table" friction="{mu} 0.005 0.0001" contype="{ct}" conaffinity="{ca}"/>'
+        for side, sign, mu in (("left", -1, mu_left), ("right", 1, mu_right)))
 
 
 def t_points(spacing: float = 0.005) -> np.ndarray:
@@ -80,10 +93,12 @@ def inside_t(p_local: np.ndarray) -> np.ndarray:
     return inside
 
 
-def push_axis(yaw: float, direction: np.ndarray) -> np.ndarray:
-    """The T's local +-y axis (in world coordinates ``[2]``) closest to ``direction``."""
-    axes = rot2(yaw) @ np.array([[0, 0], [1, -1]], float)
-    return axes[:, int(np.argmax(direction @ axes))]
+def push_axis(yaw: float, direction: np.ndarray) -> tuple[np.ndarray, int]:
+    """The T's local axis (``+-x`` or ``+-y``, in world coordinates ``[2]``) closest to ``direction``,
+    and which local axis it is (0: x, 1: y)."""
+    axes = rot2(yaw) @ np.array([[1, -1, 0, 0], [0, 0, 1, -1]], float)
+    k = int(np.argmax(direction @ axes))
+    return axes[:, k], k // 2
 
 
 def yaw_of_quat(q: np.ndarray) -> float:
@@ -97,24 +112,26 @@ def rot2(yaw: float) -> np.ndarray:
 
 
 class PushT2Env(MultiArmEnv):
-    """Two-arm Push-T with orientation keeping; action = 2-D tip displacement per arm."""
+    """Two-arm Push-T with orientation keeping; action = 2-D move of each arm's commanded tip."""
 
     name = "pusht2"
-    action_dim = 2
-    default_max_steps = 120
+    default_max_steps = 150
+    ACTUATED = (0, 1)
+    WINDUP = 0.09
+    COMMAND_LOW = np.array([-0.45, -0.45, TIP_HEIGHT, -np.pi / 2])
+    COMMAND_HIGH = np.array([0.45, 0.45, TIP_HEIGHT, -np.pi / 2])
 
-    def __init__(self, friction: str = "symmetric", friction_left: float = 0.25, friction_right: float = 0.9,
-                 friction_nominal: float = 0.5, **kwargs):
+    def __init__(self, friction: str = "symmetric", friction_left: float = 0.3, friction_right: float = 0.8,
+                 friction_nominal: float = 0.5, t_mass: float = 1.0, **kwargs):
         if friction not in ("symmetric", "asymmetric"):
             raise ValueError(f"friction must be 'symmetric' or 'asymmetric', got {friction!r}")
-        for nm, v in (("friction_left", friction_left), ("friction_right", friction_right),
-                      ("friction_nominal", friction_nominal)):
-            if v <= 0:
-                raise ValueError(f"{nm} must be > 0, got {v}")
+        fl, fr, fn = (check_option(nm, v, low=T_FRICTION, high=5.0) for nm, v in (
+            ("friction_left", friction_left), ("friction_right", friction_right), ("friction_nominal", friction_nominal)))
+        self.t_mass = check_option("t_mass", t_mass, low=0.0, low_open=True, high=20.0)
         self.friction = friction
-        self.mu = (friction_left, friction_right) if friction == "asymmetric" else (friction_nominal,) * 2
-        self.task_options = dict(friction=friction, friction_left=friction_left, friction_right=friction_right,
-                            friction_nominal=friction_nominal)
+        self.mu = (fl, fr) if friction == "asymmetric" else (fn, fn)
+        self.task_options = dict(friction=friction, friction_left=fl, friction_right=fr, friction_nominal=fn,
+                                 t_mass=self.t_mass)
         kwargs.setdefault("n_arms", 2)
         if kwargs["n_arms"] != 2:
             raise ValueError(f"pusht2 has exactly 2 arms, got n_arms={kwargs['n_arms']}")
@@ -126,8 +143,8 @@ class PushT2Env(MultiArmEnv):
         self.t_grid = t_points()
 
     def scene_spec(self) -> SceneSpec:
-        return SceneSpec(bases=[(-0.2, -0.4, np.pi / 2), (0.2, -0.4, np.pi / 2)],
-                         objects=t_block_xml(*self.mu), table_half=(0.5, 0.5))
+        return SceneSpec(bases=[(-0.2, -0.4, np.pi / 2), (0.2, -0.4, np.pi / 2)], objects=t_block_xml(self.t_mass),
+                         table=table_xml(*self.mu), table_half=(0.5, 0.5), tip_servo=PUSHER)
 
     # -- state ----------------------------------------------------------------------------
     def t_pose(self) -> tuple[np.ndarray, float]:
@@ -136,11 +153,11 @@ class PushT2Env(MultiArmEnv):
 
     def reset_task(self, rng: np.random.Generator) -> None:
         d = self.scene.data
-        pos = np.array([rng.uniform(-0.08, 0.08), rng.uniform(-0.12, -0.04)])
-        # The T's bar faces the arms (stem towards or away from them), turned by up to
-        # YAW_SPREAD; the push goes along the T's axis of symmetry, give or take HEADING_SPREAD.
-        yaw0 = float(wrap_angle(rng.integers(2) * np.pi + rng.uniform(-YAW_SPREAD, YAW_SPREAD)))
-        axis = push_axis(yaw0, AWAY_FROM_ARMS)
+        pos = np.array([rng.uniform(-0.03, 0.03), rng.uniform(-0.10, -0.04)])
+        # bar towards the arms, away from them, or sideways, turned by up to YAW_SPREAD; the push goes
+        # along the T's axis nearest "away from the arms", give or take HEADING_SPREAD.
+        yaw0 = float(wrap_angle(rng.integers(4) * np.pi / 2 + rng.uniform(-YAW_SPREAD, YAW_SPREAD)))
+        axis, _ = push_axis(yaw0, AWAY_FROM_ARMS)
         heading = np.arctan2(axis[1], axis[0]) + rng.uniform(-HEADING_SPREAD, HEADING_SPREAD)
         dist = rng.uniform(0.1, 0.16)
         self.goal = pos + dist * np.array([np.cos(heading), np.sin(heading)])
@@ -150,22 +167,21 @@ class PushT2Env(MultiArmEnv):
         d.mocap_pos[self.goal_mocap] = [self.goal[0], self.goal[1], 0]
         d.mocap_quat[self.goal_mocap] = [np.cos(yaw0 / 2), 0, 0, np.sin(yaw0 / 2)]
         for i, x in enumerate((-0.2, 0.2)):
-            rest = np.array([x + rng.uniform(-0.03, 0.03), -0.25 + rng.uniform(-0.03, 0.02), TIP_HEIGHT])
+            rest = np.array([x + rng.uniform(-0.03, 0.03), -0.3 + rng.uniform(-0.02, 0.02), TIP_HEIGHT])
             self.scene.set_arm(i, rest, -np.pi / 2)
         self.max_yaw_err = 0.0
 
-    def apply_action(self, arm: int, action_world: np.ndarray) -> None:
-        tip = self.scene.data.site_xpos[self.scene.tip_ids[arm]]
-        target = np.array([tip[0] + MAX_STEP * action_world[0], tip[1] + MAX_STEP * action_world[1], TIP_HEIGHT])
-        target[:2] = np.clip(target[:2], -0.45, 0.45)
-        self.scene.command_arm(arm, target, -np.pi / 2)
-
     def ego_state(self, arm: int) -> list[Field]:
-        return [Field("point2", self.scene.data.site_xpos[self.scene.tip_ids[arm], :2].copy())]
+        """Own tip and own commanded tip relative to it (the spring's stretch: the push force / ``kp_xy``)."""
+        tip = self.scene.data.site_xpos[self.scene.tip_ids[arm], :2].copy()
+        return [Field("point2", tip), Field("vector2", self.targets[arm][:2] - tip)]
 
     def con_fields(self) -> list[Field]:
+        """What a camera over the table sees: the T, the goal, the initial yaw and both tips."""
         pos, yaw = self.t_pose()
-        return [Field("point2", pos), Field("yaw", yaw), Field("point2", self.goal), Field("yaw", self.yaw0)]
+        tips = self.scene.tips()
+        return [Field("point2", pos), Field("yaw", yaw), Field("point2", self.goal), Field("yaw", self.yaw0),
+                *(Field("point2", tips[i, :2]) for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------
     def update_metrics(self) -> None:
@@ -196,34 +212,63 @@ class PushT2Env(MultiArmEnv):
 
 
 class PushT2Expert:
-    """State-feedback pusher pair.
+    """State-feedback pusher pair for the compliant arms: it chooses the two contact forces.
 
-    The push axis ``d`` is the T's local +-y axis closest to "away from the arms" (the goal
-    lies within ``HEADING_SPREAD`` of it by construction); :data:`_CONTACT_LINES` gives two
-    lines parallel to ``d`` that meet the bar's flat faces, normal to ``d``.  A ray along
-    each line finds the contact point ``q_k``; the arm on the left of ``d`` takes the left
-    line.  Each arm goes ``STAGE`` behind its point, slides in, and once both touch both
-    push along ``d`` turned by ``atan2(K_LAT * lateral_error, along_error)`` (at most
-    ``MAX_DEVIATION``).  Speed falls with the distance to the goal and arm k's speed is scaled by ``1 + K_YAW * yaw_err * sign(l_k)``, where ``l_k`` is its
-    lateral position: a push left of the centre of mass turns the T clockwise.  The phase
-    (approach / slide in / push / done) is a function of the current state only.
+    The push axis ``d`` is the T's local axis closest to "away from the arms" (the goal lies within
+    ``HEADING_SPREAD`` of it); ``n`` is ``d`` turned left. Two contact lines parallel to ``d`` meet the
+    T's face normal to ``d`` (:meth:`contact_anchors`); a ray along each finds the contact point
+    ``q_k`` (offset ``r_k`` from the centre of mass), and the arm on the left of ``d`` takes the left
+    line. Each arm goes ``STAGE`` behind its point and slides in. Once both touch, the expert asks for
+    the wrench
+
+        F = mu m g u + C (v_ref - v),      v_ref = V_MAX sat(K_S |e|) u,  u ~ d + sat(K_LAT (e.n) / (e.d)) n
+        M = -K_YAW (yaw - yaw_0) - K_RATE omega                              (the orientation feedback)
+
+    (``C``: ``C_V`` along ``d``, ``C_SIDE`` across; the sideways part of ``F`` within ``CONE`` of the
+    push) and splits it over the contacts: the tangential parts equal, within the friction cone
+    ``CONE``, and the normal parts ``f_a, f_b >= 0`` from ``f_a + f_b = F.d`` and the moment
+    ``sum_k r_k x f_k = M``; if a normal force would pass ``F_CAP`` of the servo's limit, the push
+    ``F`` shrinks (the moment keeps priority). Each arm then commands ``tip + (f_k + kv v_tip) / kp``,
+    the spring stretch that applies ``f_k``.
+
+    ``yaw_feedback=False`` is the same expert without its orientation feedback: it preloads the
+    springs with the forces for ``M = 0`` (the split that puts no moment on the T under the
+    *nominal* friction), then both commands advance alike at ``v_ref`` (a rigid formation: the
+    springs alone hold the T's yaw), which keeps the T straight only while the friction is what the
+    expert assumes. The phase (approach / slide in / push / done) is a function of the current state.
     """
 
     STAGE = 0.05
-    SPEED = 0.5  # of MAX_STEP
-    K_DIST = 20.0
-    K_YAW = 4.0
-    MAX_DEVIATION = np.deg2rad(45.0)
-    K_LAT = 8.0
+    V_MAX = 0.1  # m/s
+    K_S = 20.0  # 1/m: speed falls within 1/K_S of the goal
+    C_V = 60.0  # N per m/s (along d)
+    C_SIDE = 20.0  # N per m/s (across d)
+    K_YAW = 1.5  # N m per rad
+    K_RATE = 0.15  # N m per rad/s
+    CONE = 0.5  # tangential / normal force
+    K_LAT = 2.5  # the sideways error's weight in the direction the T is pushed (e: goal - T)
+    F_CAP = 1.0  # of the servo's force limit
+    F_MIN = 0.3  # N: the least normal force, which keeps both tips on the T
+    W_MOMENT = 1600.0  # weight of the moment against the push (N^2 per (N m)^2)
+    W_SIDE = 0.2  # weight of the sideways force against the push
+    ON_LINE = 0.02  # lateral distance (m) of a tip from its contact line that still counts as on it
 
-    def __init__(self, rng: np.random.Generator | None = None):
+    def __init__(self, rng: np.random.Generator | None = None, yaw_feedback: bool = True):
         self.rng = rng or np.random.default_rng()
+        self.yaw_feedback = yaw_feedback
 
     def reset(self, env: PushT2Env) -> None:
-        self.speed = self.SPEED * self.rng.uniform(0.8, 1.2)
+        self.v_max = self.V_MAX * self.rng.uniform(0.8, 1.2)
 
     @staticmethod
-    def _ray(env: PushT2Env, start: np.ndarray, d: np.ndarray) -> np.ndarray:
+    def contact_anchors(axis_kind: int) -> np.ndarray:
+        """Points ``[2, 2]`` (T frame) on the two contact lines: for a push along the T's y axis at
+        ``x = +-6.5 cm`` (on the bar); along its x axis through the bar's end and the stem's side."""
+        return np.array([[-0.065, 0.0], [0.065, 0.0]]) if axis_kind == 1 else np.array([[0.0, 0.034], [0.0, -0.055]])
+
+    @staticmethod
+    def ray(env: PushT2Env, start: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Where a ray from ``start`` along ``d`` (world, ``[2]``) first meets the T."""
         group = np.zeros(6, np.uint8)
         group[T_GROUP] = 1
         p = np.array([*start, T_HALF_HEIGHT])
@@ -231,42 +276,146 @@ class PushT2Expert:
                              np.zeros(1, np.int32))
         return start + max(dist, 0.0) * d
 
+    @staticmethod
+    def t_velocity(env: PushT2Env) -> tuple[np.ndarray, float]:
+        """The T's planar velocity ``[2]`` (m/s, world) and yaw rate (rad/s)."""
+        m = env.scene.model
+        qv = env.scene.data.qvel[m.jnt_dofadr[m.joint("tblock").id]:][:6]
+        return qv[:2].copy(), float(qv[5])
+
+    @staticmethod
+    def command_for_force(env: PushT2Env, arm: int, force: np.ndarray) -> np.ndarray:
+        """The tip command ``[2]`` whose spring stretch applies ``force`` (world, N) at arm ``arm``'s tip."""
+        servo = env.scene.spec.tip_servo
+        vel = np.zeros(6)
+        mujoco.mj_objectVelocity(env.scene.model, env.scene.data, mujoco.mjtObj.mjOBJ_SITE,
+                                 int(env.scene.tip_ids[arm]), vel, 0)
+        return env.scene.tips()[arm, :2] + (force + servo.kv_xy * vel[3:5]) / servo.kp_xy
+
+    def wrench(self, env: PushT2Env, d: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+        """The planar force ``[2]`` (world, N) and moment (N m) to apply to the T now, and the T's
+        reference velocity ``[2]`` (m/s)."""
+        centre, yaw = env.t_pose()
+        e = env.goal - centre
+        # correct the sideways error first, within what the contacts' friction can push sideways
+        slope = np.clip(self.K_LAT * (e @ n) / max(e @ d, 1e-3), -0.8 * self.CONE, 0.8 * self.CONE)
+        u = (d + slope * n) / np.sqrt(1.0 + slope**2)
+        v, omega = self.t_velocity(env)
+        v_ref = self.v_max * float(np.clip(self.K_S * np.linalg.norm(e), 0.15, 1.0)) * u
+        mu = env.task_options["friction_nominal"]
+        basis = np.array([d, n])  # world -> (along d, across d)
+        along, side = basis @ (mu * env.t_mass * GRAVITY * u) + np.array([self.C_V, self.C_SIDE]) * (basis @ (v_ref - v))
+        force = along * d + float(np.clip(side, -self.CONE * max(along, 0.0), self.CONE * max(along, 0.0))) * n
+        moment = 0.0
+        if self.yaw_feedback:
+            moment = -self.K_YAW * float(wrap_angle(yaw - env.yaw0)) - self.K_RATE * omega
+        return force, moment, v_ref
+
+    def allocate(self, force: np.ndarray, moment: float, r: np.ndarray, d: np.ndarray, n: np.ndarray,
+                 cap: float) -> np.ndarray:
+        """Contact forces ``[2, 2]`` (world) at offsets ``r [2, 2]`` from the centre of mass that apply
+        ``(force, moment)`` as well as the limits allow, in the order moment, push, sideways force.
+
+        Bounded least squares over the normal parts ``f_k in [F_MIN, cap]`` and the tangential parts
+        ``t_k in CONE [-cap, cap]`` (then clipped to each contact's cone ``|t_k| <= CONE f_k``) of
+        ``W_MOMENT (sum_k rd_k t_k - rn_k f_k - moment)^2 + (sum f - force.d)^2 + W_SIDE (sum t - force.n)^2``
+        (``rd, rn``: the offsets along ``d`` and ``n``), with a small term that keeps ``t_a = t_b``.
+        """
+        rd, rn = r @ d, r @ n
+        rows = np.array([
+            [-rn[0], -rn[1], rd[0], rd[1]],
+            [1.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, 1.0],
+            [0.0, 0.0, 1.0, -1.0],
+        ])
+        weights = np.sqrt([self.W_MOMENT, 1.0, self.W_SIDE, 0.01])
+        target = np.array([moment, max(float(force @ d), 0.0), float(force @ n), 0.0])
+        side = self.CONE * cap
+        x = lsq_linear(rows * weights[:, None], target * weights,
+                       bounds=([self.F_MIN, self.F_MIN, -side, -side], [cap, cap, side, side])).x
+        fd, fn = x[:2], np.clip(x[2:], -self.CONE * x[:2], self.CONE * x[:2])
+        return fd[:, None] * d + fn[:, None] * n
+
+    def act(self, env: PushT2Env) -> dict[str, np.ndarray]:
+        centre, yaw = env.t_pose()
+        d, kind = push_axis(yaw, AWAY_FROM_ARMS)
+        n = np.array([-d[1], d[0]])
+        anchors = [rot2(yaw) @ p for p in self.contact_anchors(kind)]
+        anchors.sort(key=lambda v: -(v @ n))  # arm 0 (left of d) takes the line with the larger n
+        tips = env.scene.tips()[:, :2]
+        radius = env.scene.geometry.tool_radius
+        contacts, goals, touching = [], [], []
+        for arm, anchor in enumerate(anchors):
+            q = self.ray(env, centre + anchor - 0.4 * d, d)
+            e = tips[arm] - q
+            behind, lat = e @ d, e @ n
+            on_line = abs(lat) < self.ON_LINE and -self.STAGE - 0.01 < behind < 0.0
+            touching.append(on_line and behind > -radius - 0.006)
+            contacts.append(q - centre)
+            goals.append(q - (radius - 0.004) * d if on_line else q - self.STAGE * d)
+        force, moment, v_ref = self.wrench(env, d, n)
+        done = env.is_done() or (env.goal - centre) @ d < 0.0  # at the goal, or past it (pushers cannot pull)
+        pushing = all(touching) and not done
+        servo = env.scene.spec.tip_servo
+        if pushing:
+            forces = self.allocate(force, moment, np.array(contacts), d, n, self.F_CAP * servo.force_xy)
+            stretch = env.targets[:, :2] - tips
+            formation = not self.yaw_feedback and all(
+                stretch[k] @ d >= 0.5 * forces[k] @ d / servo.kp_xy for k in range(2))
+        actions = {}
+        for arm in range(2):
+            cmd = env.targets[arm][:2]
+            if done:
+                target = tips[arm]  # let go
+            elif pushing and formation:  # without yaw feedback: both commands advance alike
+                target = cmd + v_ref / env.control_hz
+            elif pushing:
+                target = self.command_for_force(env, arm, forces[arm])
+            else:
+                target = goals[arm]
+            a = (target - cmd) / env.MAX_STEP[0]
+            actions[f"arm{arm}"] = env.action_from_world(arm, a / max(1.0, np.linalg.norm(a)))
+        return actions
+
+
+class OneArmPusher:
+    """The best single-arm controller we could write for pusht2 (a property-table baseline).
+
+    Arm 0 pushes alone, on the contact line through the T's centre of mass along the push axis, with
+    the same lateral steering and an orientation correction that shifts its contact point sideways
+    (``K_SHIFT`` per radian of yaw error: pushing off-centre turns the T back); arm 1 stays out of
+    the way. Its force limit is below the T's friction, so it can turn the T but not slide it.
+    """
+
+    K_SHIFT = 0.08
+    STAGE = 0.05
+
+    def __init__(self, rng: np.random.Generator | None = None):
+        self.rng = rng or np.random.default_rng()
+
+    def reset(self, env: PushT2Env) -> None:
+        self.speed = PushT2Expert.SPEED
+
     def act(self, env: PushT2Env) -> dict[str, np.ndarray]:
         centre, yaw = env.t_pose()
         to_goal = env.goal - centre
-        dist = float(np.linalg.norm(to_goal))
-        d = push_axis(yaw, AWAY_FROM_ARMS)
+        d, _ = push_axis(yaw, AWAY_FROM_ARMS)
         n = np.array([-d[1], d[0]])
-        # the push direction: steer the lateral error out (gain K_LAT), within MAX_DEVIATION of d
-        dev = np.clip(np.arctan2(self.K_LAT * (to_goal @ n), to_goal @ d), -self.MAX_DEVIATION, self.MAX_DEVIATION)
+        dev = np.clip(np.arctan2(PushT2Expert.K_LAT * (to_goal @ n), to_goal @ d), -0.7, 0.7)
         push = np.cos(dev) * d + np.sin(dev) * n
         yaw_err = float(wrap_angle(yaw - env.yaw0))
-        lines = [rot2(yaw) @ np.array([offset, 0.0]) for offset in _CONTACT_LINES]
-        lines.sort(key=lambda v: -(v @ n))  # arm 0 (left of d) takes the line with the larger n
-        tips = env.scene.tips()[:, :2]
-        radius = env.scene.geometry.tool_radius
-        targets, touching, lateral, contacts = [], [], [], []
-        for arm, off in enumerate(lines):
-            q = self._ray(env, centre + off - 0.4 * d, d)
-            contacts.append(q)
-            e = tips[arm] - q
-            behind, lat = e @ d, e @ n
-            touching.append(-0.025 < behind < -radius * 0.5 and abs(lat) < 0.01)
-            lateral.append((off @ n, lat))
-            on_line = abs(lat) < 0.01 and behind < 0.0
-            targets.append(q - (radius + 0.002) * d if on_line else q - self.STAGE * d)
-        done = env.is_done() or to_goal @ d < 0.0  # at the goal, or past it (pushers cannot pull)
-        pushing = all(touching) and not done
-        actions = {}
-        for arm in range(2):
-            if pushing:  # keep the contact along d, move by this step's displacement
-                side = np.sign(lateral[arm][0])
-                v = self.speed * MAX_STEP * min(1.0, self.K_DIST * dist) * max(0.0, 1.0 + self.K_YAW * yaw_err * side)
-                gap = (contacts[arm] - (radius - 0.003) * d - tips[arm]) @ d
-                target = tips[arm] + gap * d + v * push
-            else:
-                target = tips[arm] if done else targets[arm]
-            a = (target - tips[arm]) / MAX_STEP
-            a = a / max(1.0, np.linalg.norm(a))
-            actions[f"arm{arm}"] = env.action_from_world(arm, a)
-        return actions
+        shift = np.clip(self.K_SHIFT * yaw_err, -0.05, 0.05)
+        q = PushT2Expert.ray(env, centre + shift * n - 0.4 * d, d)
+        tip = env.scene.tips()[0, :2]
+        cmd = env.targets[0][:2]
+        e = tip - q
+        if env.is_done() or to_goal @ d < 0:
+            delta = np.zeros(2)
+        elif abs(e @ n) < 0.01 and -self.STAGE - 0.01 < e @ d < 0:
+            delta = (q - cmd) @ d * d + 0.0 * n if (cmd - q) @ d < 0 else self.speed * env.MAX_STEP[0] * push
+            delta = delta + ((q - tip) @ n) * n
+        else:
+            delta = q - self.STAGE * d - cmd
+        a = delta / env.MAX_STEP[0]
+        return {"arm0": env.action_from_world(0, a / max(1.0, np.linalg.norm(a))),
+                "arm1": env.hold_action("arm1")}

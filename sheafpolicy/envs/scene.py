@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from sheafpolicy.envs.arm import TABLE_BITS, WRIST_CAMERA_DOWN, ArmGeometry, arm_actuators_xml, arm_xml
+from sheafpolicy.envs.arm import (JOINT_DAMPING, TABLE_BITS, WORLD_REFERENCE_SITE, WRIST_CAMERA_DOWN, ArmGeometry, TipServo,
+                                  arm_actuators_xml, arm_xml, elevation_tendon_xml, tip_servo_actuators_xml)
 
 ARM_COLOURS = (
     "0.85 0.35 0.25 1", "0.25 0.45 0.85 1", "0.3 0.7 0.35 1", "0.85 0.7 0.2 1",
@@ -51,7 +52,9 @@ def ring_bases(n_arms: int, radius: float, start_angle: float = -np.pi / 2) -> l
 @dataclass
 class SceneSpec:
     """Everything :func:`build_scene_xml` needs; tasks fill ``objects`` / ``equality`` / ``contact``
-    (MJCF ``<contact>`` children, e.g. excludes) / ``attachments``."""
+    (MJCF ``<contact>`` children, e.g. excludes) / ``attachments``. ``tip_servo`` replaces the stiff
+    joint servos by compliant, force-limited Cartesian tip servos (:class:`~sheafpolicy.envs.arm.TipServo`);
+    ``table`` replaces the default table geom (e.g. two halves with different friction)."""
 
     bases: list[tuple[float, float, float]]
     geometry: ArmGeometry = field(default_factory=ArmGeometry)
@@ -67,6 +70,8 @@ class SceneSpec:
     iterations: int = 50
     cone: str = "pyramidal"
     image_size: int = 96
+    tip_servo: TipServo | None = None
+    table: str | None = None
 
 
 def build_scene_xml(spec: SceneSpec) -> str:
@@ -76,10 +81,16 @@ def build_scene_xml(spec: SceneSpec) -> str:
     if len(attachments) != n:
         raise ValueError(f"{len(attachments)} attachments for {n} arms")
     arms = "\n".join(
-        arm_xml(i, b, spec.geometry, ARM_COLOURS[i % len(ARM_COLOURS)], attachments[i], spec.wrist_camera)
+        arm_xml(i, b, spec.geometry, ARM_COLOURS[i % len(ARM_COLOURS)], attachments[i], spec.wrist_camera,
+                JOINT_DAMPING if spec.tip_servo is None else spec.tip_servo.joint_damping)
         for i, b in enumerate(spec.bases)
     )
-    actuators = "\n".join(arm_actuators_xml(i) for i in range(n))
+    if spec.tip_servo is None:
+        actuators = "\n".join(arm_actuators_xml(i) for i in range(n))
+        tendons = ""
+    else:
+        actuators = "\n".join(tip_servo_actuators_xml(i, spec.tip_servo) for i in range(n))
+        tendons = "".join(elevation_tendon_xml(i) for i in range(n))
     # One third-person camera per arm, behind and above its base looking at the centre
     # (the "local" consensus view), plus the shared one above the table.
     side_cams = []
@@ -90,6 +101,9 @@ def build_scene_xml(spec: SceneSpec) -> str:
         )
     tx, ty = spec.table_half
     ct, ca = TABLE_BITS
+    table = spec.table or (
+        f'<geom name="table" type="box" size="{tx} {ty} 0.02" pos="0 0 -0.02" material="table" '
+        f'friction="{spec.table_friction} 0.005 0.0001" contype="{ct}" conaffinity="{ca}"/>')
     return f"""
 <mujoco model="sheafpolicy_scene">
   <compiler angle="radian" autolimits="true"/>
@@ -103,9 +117,9 @@ def build_scene_xml(spec: SceneSpec) -> str:
   </asset>
   <worldbody>
     <light pos="0 0 2.0" dir="0 0 -1" directional="true" diffuse="0.8 0.8 0.8"/>
-    <geom name="table" type="box" size="{tx} {ty} 0.02" pos="0 0 -0.02" material="table"
-          friction="{spec.table_friction} 0.005 0.0001" contype="{ct}" conaffinity="{ca}"/>
+    {table}
     <body name="table_centre" pos="0 0 0"/>
+    <site name="{WORLD_REFERENCE_SITE}" pos="0 0 0" size="0.001"/>
     <camera name="top" pos="0 -0.62 0.75" xyaxes="1 0 0 0 0.77 0.64" fovy="60"/>
     {"".join(side_cams)}
     {arms}
@@ -113,6 +127,7 @@ def build_scene_xml(spec: SceneSpec) -> str:
   </worldbody>
   <contact>{spec.contact}</contact>
   <equality>{spec.equality}</equality>
+  <tendon>{tendons}</tendon>
   <actuator>{actuators}</actuator>
 </mujoco>"""
 
@@ -160,14 +175,17 @@ class Scene:
 
     def set_arm(self, arm: int, tip_world: np.ndarray, tool_elevation: float) -> None:
         """Teleport arm ``arm`` (qpos and servo targets) so its tip is at ``tip_world``."""
-        q = self.joint_targets(arm, tip_world, tool_elevation)
-        self.data.qpos[self.qpos_adr[arm]] = q
+        self.data.qpos[self.qpos_adr[arm]] = self.joint_targets(arm, tip_world, tool_elevation)
         self.data.qvel[self.qvel_adr[arm]] = 0.0
-        self.data.ctrl[self.actuator_ids[arm]] = q
+        self.command_arm(arm, tip_world, tool_elevation)
 
     def command_arm(self, arm: int, tip_world: np.ndarray, tool_elevation: float) -> None:
-        """Set the servo targets of arm ``arm`` for a tip at ``tip_world``."""
-        self.data.ctrl[self.actuator_ids[arm]] = self.joint_targets(arm, tip_world, tool_elevation)
+        """Set the servo targets of arm ``arm`` for a tip at ``tip_world``: joint angles (joint
+        servos) or the tip position and elevation themselves (tip servos)."""
+        if self.spec.tip_servo is None:
+            self.data.ctrl[self.actuator_ids[arm]] = self.joint_targets(arm, tip_world, tool_elevation)
+        else:
+            self.data.ctrl[self.actuator_ids[arm]] = [*np.asarray(tip_world, dtype=float)[:3], tool_elevation]
 
     def tool_elevation(self, arm: int) -> float:
         q = self.data.qpos[self.qpos_adr[arm]]
