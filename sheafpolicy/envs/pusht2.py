@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
-from scipy.optimize import lsq_linear
+from scipy.optimize import minimize
 
 from sheafpolicy.envs.arm import OBJECT_BITS, TABLE_BITS, TipServo
 from sheafpolicy.envs.base import Field, MultiArmEnv, check_option, wrap_angle
@@ -40,7 +40,7 @@ _STEM = (0.0, -0.0457, 0.02, 0.06)
 T_HALF_HEIGHT = 0.015
 #: the T's own friction; below every table value, so the table decides (MuJoCo takes the larger of a pair)
 T_FRICTION = 0.02
-HEADING_SPREAD = np.deg2rad(10.0)
+HEADING_SPREAD = np.deg2rad(5.0)
 YAW_SPREAD = np.deg2rad(25.0)
 AWAY_FROM_ARMS = np.array([0.0, 1.0])
 T_GROUP = 2
@@ -144,7 +144,7 @@ class PushT2Env(MultiArmEnv):
 
     def scene_spec(self) -> SceneSpec:
         return SceneSpec(bases=[(-0.2, -0.4, np.pi / 2), (0.2, -0.4, np.pi / 2)], objects=t_block_xml(self.t_mass),
-                         table=table_xml(*self.mu), table_half=(0.5, 0.5), tip_servo=PUSHER)
+                         table=table_xml(*self.mu), table_half=(0.5, 0.5), tip_servo=PUSHER, cone="elliptic")
 
     # -- state ----------------------------------------------------------------------------
     def t_pose(self) -> tuple[np.ndarray, float]:
@@ -242,7 +242,7 @@ class PushT2Expert:
     V_MAX = 0.1  # m/s
     K_S = 20.0  # 1/m: speed falls within 1/K_S of the goal
     C_V = 60.0  # N per m/s (along d)
-    C_SIDE = 20.0  # N per m/s (across d)
+    C_SIDE = 60.0  # N per m/s (across d)
     K_YAW = 1.5  # N m per rad
     K_RATE = 0.15  # N m per rad/s
     CONE = 0.5  # tangential / normal force
@@ -250,8 +250,9 @@ class PushT2Expert:
     F_CAP = 1.0  # of the servo's force limit
     F_MIN = 0.3  # N: the least normal force, which keeps both tips on the T
     W_MOMENT = 1600.0  # weight of the moment against the push (N^2 per (N m)^2)
-    W_SIDE = 0.2  # weight of the sideways force against the push
+    W_SIDE = 8.0  # weight of the sideways force against the push
     ON_LINE = 0.02  # lateral distance (m) of a tip from its contact line that still counts as on it
+    TOUCH = 0.015  # gap (m) between a tip and the T that still counts as touching
 
     def __init__(self, rng: np.random.Generator | None = None, yaw_feedback: bool = True):
         self.rng = rng or np.random.default_rng()
@@ -263,8 +264,9 @@ class PushT2Expert:
     @staticmethod
     def contact_anchors(axis_kind: int) -> np.ndarray:
         """Points ``[2, 2]`` (T frame) on the two contact lines: for a push along the T's y axis at
-        ``x = +-6.5 cm`` (on the bar); along its x axis through the bar's end and the stem's side."""
-        return np.array([[-0.065, 0.0], [0.065, 0.0]]) if axis_kind == 1 else np.array([[0.0, 0.034], [0.0, -0.055]])
+        ``x = +-6.5 cm`` (on the bar); along its x axis on the bar's end (near its outer edge, for the
+        lever) and on the stem's side."""
+        return np.array([[-0.065, 0.0], [0.065, 0.0]]) if axis_kind == 1 else np.array([[0.0, 0.045], [0.0, -0.055]])
 
     @staticmethod
     def ray(env: PushT2Env, start: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -314,25 +316,28 @@ class PushT2Expert:
     def allocate(self, force: np.ndarray, moment: float, r: np.ndarray, d: np.ndarray, n: np.ndarray,
                  cap: float) -> np.ndarray:
         """Contact forces ``[2, 2]`` (world) at offsets ``r [2, 2]`` from the centre of mass that apply
-        ``(force, moment)`` as well as the limits allow, in the order moment, push, sideways force.
+        ``(force, moment)`` as well as the limits allow, in the order moment, sideways force, push.
 
-        Bounded least squares over the normal parts ``f_k in [F_MIN, cap]`` and the tangential parts
-        ``t_k in CONE [-cap, cap]`` (then clipped to each contact's cone ``|t_k| <= CONE f_k``) of
-        ``W_MOMENT (sum_k rd_k t_k - rn_k f_k - moment)^2 + (sum f - force.d)^2 + W_SIDE (sum t - force.n)^2``
-        (``rd, rn``: the offsets along ``d`` and ``n``), with a small term that keeps ``t_a = t_b``.
+        Minimises ``W_MOMENT (sum_k rd_k t_k - rn_k f_k - moment)^2 + (sum f - force.d)^2
+        + W_SIDE (sum t - force.n)^2`` over the normal parts ``f_k in [F_MIN, cap]`` and the sideways
+        parts ``|t_k| <= CONE f_k`` (``rd, rn``: the offsets along ``d`` and ``n``): a contact near the
+        centre of mass takes more of the sideways force, a pair of opposite ones may help turn the T.
         """
         rd, rn = r @ d, r @ n
         rows = np.array([
             [-rn[0], -rn[1], rd[0], rd[1]],
             [1.0, 1.0, 0.0, 0.0],
             [0.0, 0.0, 1.0, 1.0],
-            [0.0, 0.0, 1.0, -1.0],
-        ])
-        weights = np.sqrt([self.W_MOMENT, 1.0, self.W_SIDE, 0.01])
-        target = np.array([moment, max(float(force @ d), 0.0), float(force @ n), 0.0])
-        side = self.CONE * cap
-        x = lsq_linear(rows * weights[:, None], target * weights,
-                       bounds=([self.F_MIN, self.F_MIN, -side, -side], [cap, cap, side, side])).x
+        ]) * np.sqrt([self.W_MOMENT, 1.0, self.W_SIDE])[:, None]
+        target = np.array([moment, max(float(force @ d), 0.0), float(force @ n)]) * np.sqrt(
+            [self.W_MOMENT, 1.0, self.W_SIDE])
+        # |t_k| <= CONE f_k as four linear inequalities  g x >= 0
+        cone = np.array([[self.CONE, 0, -1, 0], [self.CONE, 0, 1, 0], [0, self.CONE, 0, -1], [0, self.CONE, 0, 1]])
+        start = np.array([cap / 2, cap / 2, 0.0, 0.0])
+        x = minimize(lambda x: float(np.sum((rows @ x - target) ** 2)), start,
+                     jac=lambda x: 2 * rows.T @ (rows @ x - target), method="SLSQP",
+                     bounds=[(self.F_MIN, cap)] * 2 + [(-self.CONE * cap, self.CONE * cap)] * 2,
+                     constraints=[{"type": "ineq", "fun": lambda x: cone @ x, "jac": lambda x: cone}]).x
         fd, fn = x[:2], np.clip(x[2:], -self.CONE * x[:2], self.CONE * x[:2])
         return fd[:, None] * d + fn[:, None] * n
 
@@ -350,7 +355,7 @@ class PushT2Expert:
             e = tips[arm] - q
             behind, lat = e @ d, e @ n
             on_line = abs(lat) < self.ON_LINE and -self.STAGE - 0.01 < behind < 0.0
-            touching.append(on_line and behind > -radius - 0.006)
+            touching.append(on_line and behind > -radius - self.TOUCH)
             contacts.append(q - centre)
             goals.append(q - (radius - 0.004) * d if on_line else q - self.STAGE * d)
         force, moment, v_ref = self.wrench(env, d, n)
