@@ -81,6 +81,7 @@ def arm_xml(
     attachment: str = "",
     wrist_camera: tuple[str, str] = WRIST_CAMERA_DOWN,
     damping: tuple[float, float, float, float] = JOINT_DAMPING,
+    armature: float = 0.02,
 ) -> str:
     """MJCF for arm ``index`` with its base at ``(x, y, yaw)``; ``attachment`` goes at the tool tip.
 
@@ -96,16 +97,16 @@ def arm_xml(
     <body name="{p}/base" pos="{x:.4f} {y:.4f} 0" euler="0 0 {yaw:.5f}">
       <geom type="cylinder" size="0.05 {h / 2:.4f}" pos="0 0 {h / 2:.4f}" contype="0" conaffinity="0" rgba="0.3 0.3 0.3 1"/>
       <body name="{p}/l1" pos="0 0 {h:.4f}" gravcomp="1">
-        <joint name="{p}/j0" type="hinge" axis="0 0 1" damping="{damping[0]}" armature="0.02"/>
+        <joint name="{p}/j0" type="hinge" axis="0 0 1" damping="{damping[0]}" armature="{armature}"/>
         <geom type="sphere" size="{r * 1.6:.4f}" {g}/>
         <body name="{p}/l2" gravcomp="1">
-          <joint name="{p}/j1" type="hinge" axis="0 1 0" damping="{damping[1]}" armature="0.02"/>
+          <joint name="{p}/j1" type="hinge" axis="0 1 0" damping="{damping[1]}" armature="{armature}"/>
           <geom type="capsule" fromto="0 0 0 {geom.upper:.4f} 0 0" size="{r:.4f}" {g}/>
           <body name="{p}/l3" pos="{geom.upper:.4f} 0 0" gravcomp="1">
-            <joint name="{p}/j2" type="hinge" axis="0 1 0" damping="{damping[2]}" armature="0.02"/>
+            <joint name="{p}/j2" type="hinge" axis="0 1 0" damping="{damping[2]}" armature="{armature}"/>
             <geom type="capsule" fromto="0 0 0 {geom.forearm:.4f} 0 0" size="{r * 0.85:.4f}" {g}/>
             <body name="{p}/l4" pos="{geom.forearm:.4f} 0 0" gravcomp="1">
-              <joint name="{p}/j3" type="hinge" axis="0 1 0" damping="{damping[3]}" armature="0.02"/>
+              <joint name="{p}/j3" type="hinge" axis="0 1 0" damping="{damping[3]}" armature="{armature}"/>
               <geom type="capsule" fromto="0 0 0 {geom.tool:.4f} 0 0" size="{tr:.4f}" {g} friction="0.9 0.005 0.0001" priority="1"/>
               <site name="{p}/tip" pos="{geom.tool:.4f} 0 0" size="0.006"/>
               <camera name="{p}/wrist" pos="{wrist_camera[0]}" xyaxes="{wrist_camera[1]}" fovy="75"/>
@@ -169,11 +170,12 @@ def tip_servo_actuators_xml(index: int, servo: TipServo) -> str:
     return "\n".join(out)
 
 
-def arm_actuators_xml(index: int) -> str:
-    """Position servos on the four joints of arm ``index``."""
+def arm_actuators_xml(index: int, gain_scale: float = 1.0) -> str:
+    """Position servos on the four joints of arm ``index`` (gains times ``gain_scale``)."""
     p = f"arm{index}"
     gains = (1000, 1000, 600, 200)
     return "\n".join(
-        f'<position name="{p}/a{j}" joint="{p}/j{j}" kp="{kp}" kv="{kp / 50:.2f}" ctrlrange="-6.3 6.3"/>'
+        f'<position name="{p}/a{j}" joint="{p}/j{j}" kp="{kp * gain_scale:.1f}" kv="{kp * gain_scale / 50:.2f}" '
+        f'ctrlrange="-6.3 6.3"/>'
         for j, kp in enumerate(gains)
     )

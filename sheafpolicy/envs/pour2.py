@@ -2,18 +2,21 @@
 
 Arm 0 (west) holds an open cup with ``n_beans`` spheres (the grasp is rigid: the cup is part
 of the wrist), arm 1 (east) holds a wider pot.  Tools are level; tilting the cup is the
-tool-elevation action.  Each episode is classified as in the paper's table 2, checked in
-this order:
+tool-elevation action.  The pour happens north or south of the table centre (``MEETING_Y``):
+both arms must go to the same side, and a cup emptied where the pot is not spills its beans on
+the table.  Each episode is classified as in the paper's table 2, checked in this order:
 
-    AC  arms (or the cup and pot) touched at any time
-    CF  spilled share > CF_SPILL, or share in the pot < CF_IN_POT   (clear failure)
-    SO  spilled share > SO_SPILL, or share in the pot < FS_IN_POT   (minor spill)
-    NR  an arm ends more than REST_TOL from its rest position, or the cup is not level
+    AC  arms (or the cup and pot) touched at any time                  (arm collision)
+    CF  spilled share > CF_SPILL                                       (clear failure: misaligned pour)
+    SO  spilled share > SO_SPILL                                       (minor spill)
+    NR  share in the pot < FS_IN_POT, or an arm ends more than REST_TOL from the episode's own
+        rest pose, or the cup is not level                            (incomplete, or no return)
     FS  fully successful
 
 A bean is "in the pot" inside the pot's inner box, "in the cup" inside the cup's, and
-"spilled" anywhere else.  The episode terminates once the cup is (nearly) empty and both
-arms are back at rest.
+"spilled" once it lies outside both below ``SPILL_Z`` (on or just above the table); a bean in
+flight, or still stacked above the cup's rim right after the reset, is neither.  The episode
+terminates once the cup is (nearly) empty and both arms are back at rest.
 """
 
 from __future__ import annotations
@@ -21,16 +24,15 @@ from __future__ import annotations
 import numpy as np
 
 from sheafpolicy.envs.arm import ARM_BITS, OBJECT_BITS, WRIST_CAMERA_LEVEL
-from sheafpolicy.envs.base import Field, MultiArmEnv
+from sheafpolicy.envs.base import Field, MultiArmEnv, check_option
 from sheafpolicy.envs.scene import SceneSpec
 
 CF_SPILL, SO_SPILL = 0.25, 0.05
-CF_IN_POT, FS_IN_POT = 0.5, 0.9
+FS_IN_POT = 0.9
+SPILL_Z = 0.05  # m: a bean outside both containers and below this height has been spilled
 REST_TOL = 0.04
 LEVEL_TOL = 0.2  # rad of cup tilt still counted as level
 EMPTY = 0.1  # share of beans left in the cup at which pouring counts as done
-MAX_STEP = 0.02  # metres per control step at |action| = 1
-MAX_TILT_STEP = 0.25  # rad per control step at |action| = 1
 BEAN_RADIUS = 0.006
 CUP_HALF, CUP_HEIGHT = 0.03, 0.075
 POT_HALF, POT_HEIGHT = 0.065, 0.07
@@ -56,16 +58,14 @@ def open_box_xml(name: str, half: float, height: float, pos: str, rgba: str) -> 
 
 
 class Pour2Env(MultiArmEnv):
-    """Two-arm bean pouring; action per arm = (dx, dy, dz, d_tilt) of its tool."""
+    """Two-arm bean pouring; action per arm = move of its tool's command (x, y, z, tilt)."""
 
     name = "pour2"
-    action_dim = 4
     default_max_steps = 200
+    ACTUATED = (0, 1, 2, 3)
 
     def __init__(self, n_beans: int = 24, **kwargs):
-        if not 1 <= n_beans <= 100:
-            raise ValueError(f"n_beans must be in [1, 100], got {n_beans}")
-        self.n_beans = int(n_beans)
+        self.n_beans = check_option("n_beans", n_beans, integer=True, low=1, high=100)
         self.task_options = dict(n_beans=self.n_beans)
         kwargs.setdefault("n_arms", 2)
         if kwargs["n_arms"] != 2:
@@ -108,8 +108,9 @@ class Pour2Env(MultiArmEnv):
                 local[:, 2] < height + 0.01)
 
         cup, pot = inside(self.cup_body, CUP_HALF, CUP_HEIGHT), inside(self.pot_body, POT_HALF, POT_HEIGHT)
+        fallen = beans[:, 2] < SPILL_Z
         n = float(self.n_beans)
-        return cup.sum() / n, (pot & ~cup).sum() / n, (~cup & ~pot).sum() / n
+        return cup.sum() / n, (pot & ~cup).sum() / n, (~cup & ~pot & fallen).sum() / n
 
     def reset_task(self, rng: np.random.Generator) -> None:
         from mujoco import mj_forward
@@ -130,25 +131,24 @@ class Pour2Env(MultiArmEnv):
             qa = self.bean_qadr[k]
             d.qpos[qa: qa + 3] = cup + np.array([*(off + jitter), BEAN_RADIUS + 0.002 + layer * 2.3 * BEAN_RADIUS])
             d.qpos[qa + 3: qa + 7] = [1, 0, 0, 0]
-        self.targets = [np.array([*self.rest[i], 0.0]) for i in range(2)]
-
-    def apply_action(self, arm: int, action_world: np.ndarray) -> None:
-        self.integrate_target(arm, MAX_STEP * action_world[:3], MAX_TILT_STEP * action_world[3])
 
     def ego_state(self, arm: int) -> list[Field]:
         tip = self.scene.data.site_xpos[self.scene.tip_ids[arm]].copy()
         return [Field("point3", tip), Field("scalar", self.scene.tool_elevation(arm))]
 
     def con_fields(self) -> list[Field]:
+        """What a camera over the table sees: cup, its tilt, pot, where the beans are, and both tips."""
         in_cup, in_pot, _ = self.bean_shares()
+        tips = self.scene.tips()
         return [Field("point3", self.cup_pos()), Field("scalar", self.scene.tool_elevation(0)),
-                Field("point3", self.pot_pos()), Field("scalar", np.array([in_cup, in_pot]))]
+                Field("point3", self.pot_pos()), Field("scalar", np.array([in_cup, in_pot])),
+                *(Field("point3", tips[i]) for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------
     def update_metrics(self) -> None:
         self.in_cup, self.in_pot, self.spilled = self.bean_shares()
         tips = self.scene.tips()
-        self.rest_err = [float(np.linalg.norm(tips[i] - REST[i])) for i in range(2)]
+        self.rest_err = [float(np.linalg.norm(tips[i] - self.rest[i])) for i in range(2)]
         self.level = abs(self.scene.tool_elevation(0)) <= LEVEL_TOL
 
     def at_rest(self) -> bool:
@@ -172,41 +172,48 @@ def classify_pour(arm_collision: bool, in_pot: float, spilled: float, at_rest: b
     """FS / NR / SO / AC / CF from an episode's end state (thresholds in the module docstring)."""
     if arm_collision:
         return "AC"
-    if spilled > CF_SPILL or in_pot < CF_IN_POT:
+    if spilled > CF_SPILL:
         return "CF"
-    if spilled > SO_SPILL or in_pot < FS_IN_POT:
+    if spilled > SO_SPILL:
         return "SO"
-    if not at_rest:
+    if in_pot < FS_IN_POT or not at_rest:
         return "NR"
     return "FS"
 
 
 class Pour2Expert:
-    """State-feedback pouring pair with a random meeting side (the mode that needs agreement).
+    """State-feedback pouring pair that commits to a side (the mode that needs agreement).
 
-    Per episode the pair draws ``side`` in {north, south}: the pot goes to
-    ``(x_m, side * MEETING_Y, z_pot)``.  The pourer's target is always computed from where
-    the pot *is*: the cup's centre is held above the pot's, clear of the rim; it tilts once the
-    lip is within ``AIM_TOL`` of that point and the pot is still, and tilts back when the
-    cup holds at most ``EMPTY`` of the beans.  Then it returns to rest; the pot arm returns
-    once the cup is level and away.  Every decision is a function of the observable state
-    (cup, pot, bean shares) and the drawn side.
+    Per episode the pair draws ``side`` in {north, south} and one meeting point on it,
+    ``(x_m, side * MEETING_Y, z_pot)``. The pot arm carries the pot there and holds it. The pourer
+    goes to pour above that point: its cup's centre over where the pot should be, its lowest corner
+    ``CLEARANCE`` above the rim. It aims at the pot itself once the pot is within ``ALIGN`` of the
+    meeting point, and tilts when the lip is within ``AIM_TOL`` of its aim and either the pot is
+    settled under it or ``COMMIT_STEP`` control steps have passed: it does not wait for a pot that
+    went elsewhere, it pours where it committed to (and spills). It tilts back when the cup holds at
+    most ``EMPTY`` of the beans, then returns to its rest pose; the pot arm returns once the cup is
+    level again. ``sides=(cup_side, pot_side)`` overrides the draw per arm (e.g. two different
+    sides: the miscoordination that independent sampling can produce).
     """
 
     CLEARANCE = 0.025
-    HOVER = 0.08  # extra height while the pot is not yet in place
     AIM_BACK = 0.035
-    TILT_RATE = 0.8  # of MAX_TILT_STEP
+    TILT_RATE = 0.8  # of the tilt step
     AIM_TOL = 0.02
+    ALIGN = 0.06
+    COMMIT_STEP = 45
     POUR_TILT = -2.2
 
-    def __init__(self, rng: np.random.Generator | None = None):
+    def __init__(self, rng: np.random.Generator | None = None, sides: tuple[float, float] | None = None):
         self.rng = rng or np.random.default_rng()
+        self.sides = sides
 
     def reset(self, env: Pour2Env) -> None:
-        self.side = float(self.rng.choice([-1.0, 1.0]))
-        self.meet = np.array([self.rng.uniform(0.0, 0.05), self.side * MEETING_Y + self.rng.uniform(-0.02, 0.02),
-                              self.rng.uniform(0.1, 0.13)])
+        side = float(self.rng.choice([-1.0, 1.0]))
+        offset = np.array([self.rng.uniform(0.0, 0.05), self.rng.uniform(-0.02, 0.02), self.rng.uniform(0.1, 0.13)])
+        self.side = side
+        sides = self.sides or (side, side)
+        self.meet = [np.array([offset[0], s * MEETING_Y + offset[1], offset[2]]) for s in sides]
         self.speed = self.rng.uniform(0.6, 0.9)
 
     @staticmethod
@@ -218,39 +225,37 @@ class Pour2Expert:
 
     def _move(self, env, arm, target_tip, target_tilt, speed) -> np.ndarray:
         tip = env.scene.tips()[arm]
-        delta = (target_tip - tip) / MAX_STEP
+        delta = (target_tip - tip) / env.MAX_STEP[:3]
         delta = delta * min(1.0, speed / max(np.linalg.norm(delta), 1e-9))
-        dtilt = np.clip((target_tilt - env.scene.tool_elevation(arm)) / MAX_TILT_STEP,
-                        -self.TILT_RATE, self.TILT_RATE)
+        dtilt = np.clip((target_tilt - env.scene.tool_elevation(arm)) / env.MAX_STEP[3], -self.TILT_RATE, self.TILT_RATE)
         return np.array([*delta, dtilt])
 
     def act(self, env: Pour2Env) -> dict[str, np.ndarray]:
         pot = env.pot_pos()
         tilt = env.scene.tool_elevation(0)
-        pot_goal = self.meet
-        pot_settled = np.linalg.norm(pot - pot_goal) < 0.01
+        planned = self.meet[0]  # where the pourer expects the pot
+        pot_here = np.linalg.norm(pot - planned) < self.ALIGN
+        aim = pot if pot_here else planned
+        pot_settled = pot_here and np.linalg.norm(pot - self.meet[1]) < 0.01
         emptied = env.in_cup <= EMPTY
-        # pourer: arm 0's heading towards the pot is the cup's radial direction
-        yaw0 = np.arctan2(pot[1] - env.scene.base_pose[0, 1], pot[0] - env.scene.base_pose[0, 0])
-        # cup centre over the pot centre, its lowest corner CLEARANCE above the rim
+        # pourer: arm 0's heading towards its aim is the cup's radial direction
+        yaw0 = np.arctan2(aim[1] - env.scene.base_pose[0, 1], aim[0] - env.scene.base_pose[0, 0])
+        # cup centre over the aim, its lowest corner CLEARANCE above the rim
         c, s_ = abs(np.cos(tilt)), abs(np.sin(tilt))
         centre_z = POT_HEIGHT + self.CLEARANCE + CUP_HEIGHT / 2 * c + (CUP_HALF + WALL) * s_
         off = self._cup_offset(tilt)
         back = off[0] + self.AIM_BACK * s_  # tilted, the cup's centre sits behind the pot's
-        tip_for_cup = pot + np.array([-np.cos(yaw0) * back, -np.sin(yaw0) * back, centre_z - off[1]])
-        if np.linalg.norm(pot - pot_goal) > 0.03:  # wait above until the pot has arrived
-            tip_for_cup[2] += self.HOVER
+        tip_for_cup = aim + np.array([-np.cos(yaw0) * back, -np.sin(yaw0) * back, centre_z - off[1]])
         tip0 = env.scene.tips()[0]
         if emptied:  # level the cup first, then go home
             a0 = self._move(env, 0, env.rest[0] if abs(tilt) < 0.3 else tip0, 0.0, self.speed)
         else:
-            aim_err = np.linalg.norm(tip0 - tip_for_cup)
-            pour = pot_settled and aim_err < self.AIM_TOL
+            aimed = np.linalg.norm(tip0 - tip_for_cup) < self.AIM_TOL
+            pour = aimed and (pot_settled or env.t >= self.COMMIT_STEP)
             target_tilt = self.POUR_TILT if pour or tilt < -0.3 else 0.0
             a0 = self._move(env, 0, tip_for_cup, target_tilt, self.speed)
-        # pot arm: to the meeting point, hold, return when the cup is empty and level again
+        # pot arm: to its meeting point, hold, return when the cup is empty and level again
         cup_back = emptied and abs(tilt) < 0.3
         tip1 = env.scene.tips()[1]
-        pot_minus_tip = pot - tip1
-        a1 = self._move(env, 1, (env.rest[1] if cup_back else pot_goal - pot_minus_tip), 0.0, self.speed)
+        a1 = self._move(env, 1, (env.rest[1] if cup_back else self.meet[1] - (pot - tip1)), 0.0, self.speed)
         return {"arm0": env.action_from_world(0, a0), "arm1": env.action_from_world(1, a1)}

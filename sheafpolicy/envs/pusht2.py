@@ -45,7 +45,7 @@ YAW_SPREAD = np.deg2rad(25.0)
 AWAY_FROM_ARMS = np.array([0.0, 1.0])
 T_GROUP = 2
 #: the arms' tip servos: soft enough that friction and the push point decide how the T turns
-PUSHER = TipServo(kp_xy=60.0, kv_xy=4.0, force_xy=4.5)
+PUSHER = TipServo(kp_xy=40.0, kv_xy=4.0, force_xy=4.5)
 
 
 def t_block_xml(mass: float) -> str:
@@ -117,7 +117,7 @@ class PushT2Env(MultiArmEnv):
     name = "pusht2"
     default_max_steps = 150
     ACTUATED = (0, 1)
-    WINDUP = 0.09
+    WINDUP = 0.12
     COMMAND_LOW = np.array([-0.45, -0.45, TIP_HEIGHT, -np.pi / 2])
     COMMAND_HIGH = np.array([0.45, 0.45, TIP_HEIGHT, -np.pi / 2])
 
@@ -386,41 +386,43 @@ class PushT2Expert:
 class OneArmPusher:
     """The best single-arm controller we could write for pusht2 (a property-table baseline).
 
-    Arm 0 pushes alone, on the contact line through the T's centre of mass along the push axis, with
-    the same lateral steering and an orientation correction that shifts its contact point sideways
-    (``K_SHIFT`` per radian of yaw error: pushing off-centre turns the T back); arm 1 stays out of
-    the way. Its force limit is below the T's friction, so it can turn the T but not slide it.
+    Arm 0 does the pair's job alone with the same machinery: its contact point lies on the T's face
+    at the lateral offset ``l`` where its force's moment cancels the yaw feedback's (``M = -l f``,
+    kept within ``MAX_OFFSET`` of the centre of mass), it pushes with the wrench's force (capped by
+    its servo), and arm 1 holds still. One arm's force limit is below the T's friction at the nominal
+    coefficient, so no placement of its single contact slides the T; this controller is there to
+    measure that, not to assume it.
     """
 
-    K_SHIFT = 0.08
-    STAGE = 0.05
+    MAX_OFFSET = 0.06
 
     def __init__(self, rng: np.random.Generator | None = None):
-        self.rng = rng or np.random.default_rng()
+        self.pair = PushT2Expert(rng)
 
     def reset(self, env: PushT2Env) -> None:
-        self.speed = PushT2Expert.SPEED
+        self.pair.reset(env)
 
     def act(self, env: PushT2Env) -> dict[str, np.ndarray]:
         centre, yaw = env.t_pose()
-        to_goal = env.goal - centre
         d, _ = push_axis(yaw, AWAY_FROM_ARMS)
         n = np.array([-d[1], d[0]])
-        dev = np.clip(np.arctan2(PushT2Expert.K_LAT * (to_goal @ n), to_goal @ d), -0.7, 0.7)
-        push = np.cos(dev) * d + np.sin(dev) * n
-        yaw_err = float(wrap_angle(yaw - env.yaw0))
-        shift = np.clip(self.K_SHIFT * yaw_err, -0.05, 0.05)
-        q = PushT2Expert.ray(env, centre + shift * n - 0.4 * d, d)
+        force, moment, _ = self.pair.wrench(env, d, n)
+        push = max(float(force @ d), 1e-6)
+        offset = float(np.clip(-moment / push, -self.MAX_OFFSET, self.MAX_OFFSET))
+        q = PushT2Expert.ray(env, centre + offset * n - 0.4 * d, d)
         tip = env.scene.tips()[0, :2]
-        cmd = env.targets[0][:2]
         e = tip - q
-        if env.is_done() or to_goal @ d < 0:
-            delta = np.zeros(2)
-        elif abs(e @ n) < 0.01 and -self.STAGE - 0.01 < e @ d < 0:
-            delta = (q - cmd) @ d * d + 0.0 * n if (cmd - q) @ d < 0 else self.speed * env.MAX_STEP[0] * push
-            delta = delta + ((q - tip) @ n) * n
+        radius = env.scene.geometry.tool_radius
+        on_line = abs(e @ n) < PushT2Expert.ON_LINE and -PushT2Expert.STAGE - 0.01 < e @ d < 0.0
+        done = env.is_done() or (env.goal - centre) @ d < 0.0
+        if done:
+            target = tip
+        elif on_line and e @ d > -radius - PushT2Expert.TOUCH:
+            cap = env.scene.spec.tip_servo.force_xy
+            target = PushT2Expert.command_for_force(env, 0, min(push, cap) * d)
+        elif on_line:
+            target = q - (radius - 0.004) * d
         else:
-            delta = q - self.STAGE * d - cmd
-        a = delta / env.MAX_STEP[0]
-        return {"arm0": env.action_from_world(0, a / max(1.0, np.linalg.norm(a))),
-                "arm1": env.hold_action("arm1")}
+            target = q - PushT2Expert.STAGE * d
+        a = (target - env.targets[0][:2]) / env.MAX_STEP[0]
+        return {"arm0": env.action_from_world(0, a / max(1.0, np.linalg.norm(a))), "arm1": env.hold_action("arm1")}

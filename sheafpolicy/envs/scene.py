@@ -72,6 +72,10 @@ class SceneSpec:
     image_size: int = 96
     tip_servo: TipServo | None = None
     table: str | None = None
+    view_scale: float = 1.0  # the shared top camera's distance from the table centre, as a multiple
+    #: joint servo gains, damping and armature as a multiple (a scene with k times longer links has
+    #: about k^3 times their inertia: ``k**3`` keeps the arms' dynamics the same)
+    joint_gain_scale: float = 1.0
 
 
 def build_scene_xml(spec: SceneSpec) -> str:
@@ -82,11 +86,12 @@ def build_scene_xml(spec: SceneSpec) -> str:
         raise ValueError(f"{len(attachments)} attachments for {n} arms")
     arms = "\n".join(
         arm_xml(i, b, spec.geometry, ARM_COLOURS[i % len(ARM_COLOURS)], attachments[i], spec.wrist_camera,
-                JOINT_DAMPING if spec.tip_servo is None else spec.tip_servo.joint_damping)
+                tuple(spec.joint_gain_scale * c for c in JOINT_DAMPING) if spec.tip_servo is None
+                else spec.tip_servo.joint_damping, 0.02 * spec.joint_gain_scale)
         for i, b in enumerate(spec.bases)
     )
     if spec.tip_servo is None:
-        actuators = "\n".join(arm_actuators_xml(i) for i in range(n))
+        actuators = "\n".join(arm_actuators_xml(i, spec.joint_gain_scale) for i in range(n))
         tendons = ""
     else:
         actuators = "\n".join(tip_servo_actuators_xml(i, spec.tip_servo) for i in range(n))
@@ -120,7 +125,7 @@ def build_scene_xml(spec: SceneSpec) -> str:
     {table}
     <body name="table_centre" pos="0 0 0"/>
     <site name="{WORLD_REFERENCE_SITE}" pos="0 0 0" size="0.001"/>
-    <camera name="top" pos="0 -0.62 0.75" xyaxes="1 0 0 0 0.77 0.64" fovy="60"/>
+    <camera name="top" pos="0 {-0.62 * spec.view_scale:.3f} {0.75 * spec.view_scale:.3f}" xyaxes="1 0 0 0 0.77 0.64" fovy="60"/>
     {"".join(side_cams)}
     {arms}
     {spec.objects}
