@@ -62,7 +62,7 @@ def test_pusht2_api_spaces_and_seeds():
     env.reset(seed=3)
     np.testing.assert_array_equal(env.state(), state_a)
     np.testing.assert_array_equal(env.step(actions)[0]["arm1"]["con/state"], first["arm1"]["con/state"])
-    assert not np.array_equal(env.reset(seed=4)[0]["arm0"]["con/state"], state_a[-8:])
+    assert not np.array_equal(env.reset(seed=4)[0]["arm0"]["con/state"], state_a[-12:])
 
 
 def test_pusht2_bad_options_are_named():
@@ -151,6 +151,7 @@ def test_con_dropout_repeats_the_last_view(dropout):
 
 def test_spaces_are_available_before_reset():
     env = make("pusht2")
-    assert env.agents == [] and env.observation_space("arm1")["con/state"].shape == (8,)
+    # T pose, goal, initial yaw (angles as cos/sin) and both tips
+    assert env.agents == [] and env.observation_space("arm1")["con/state"].shape == (12,)
     with pytest.raises(ValueError, match="unknown agent"):
         env.action_space("arm2")

@@ -13,6 +13,7 @@ def test_pour_outcome_classes_on_constructed_states():
     assert classify_pour(False, 0.1, 0.9, True) == "CF"  # misplaced pot: beans on the table
     assert classify_pour(False, 0.85, 0.1, False) == "SO"
     assert classify_pour(False, 0.95, 0.02, False) == "NR"
+    assert classify_pour(False, 0.1, 0.0, True) == "NR"  # beans never poured, none spilled: incomplete, not CF
 
 
 def test_pour_env_classifies_a_misplaced_pot_and_a_forced_collision():

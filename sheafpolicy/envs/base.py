@@ -369,10 +369,10 @@ class MultiArmEnv(ParallelEnv):
                 self.arm_collision = True
         self.t += 1
         self.update_metrics()
-        done = self.is_done()
+        done = bool(self.is_done())
         trunc = self.t >= self.max_steps
         obs = self._observe()
-        r = self.reward()
+        r = float(self.reward())
         info = self.metrics()
         agents = self.agents
         if done or trunc:

@@ -39,12 +39,17 @@ def make_expert(env: MultiArmEnv, seed: int | None = None):
     return expert_cls(np.random.default_rng(seed))
 
 
-def run_expert_episode(env: MultiArmEnv, seed: int) -> dict:
-    """Run ``env``'s expert for one episode from ``reset(seed=seed)``; returns the final metrics (``infos["arm0"]``)."""
-    expert = make_expert(env, seed)
+def run_controller_episode(env: MultiArmEnv, controller, seed: int) -> dict:
+    """Run a scripted ``controller`` (``reset(env)``, ``act(env) -> actions``) for one episode from
+    ``reset(seed=seed)``; returns the final metrics (``infos["arm0"]``)."""
     env.reset(seed=seed)
-    expert.reset(env)
+    controller.reset(env)
     infos = {}
     while env.agents:
-        _, _, _, _, infos = env.step(expert.act(env))
+        _, _, _, _, infos = env.step(controller.act(env))
     return infos["arm0"]
+
+
+def run_expert_episode(env: MultiArmEnv, seed: int) -> dict:
+    """Run ``env``'s expert for one episode from ``reset(seed=seed)``; returns the final metrics (``infos["arm0"]``)."""
+    return run_controller_episode(env, make_expert(env, seed), seed)

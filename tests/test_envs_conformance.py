@@ -1,0 +1,104 @@
+"""PettingZoo's own conformance tests on every task and variant, and strict options and actions."""
+
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from sheafpolicy.envs import make
+
+VARIANTS = [
+    ("pusht2", {}),
+    ("pusht2", {"friction": "asymmetric"}),
+    ("pusht2", {"con_view": "local", "con_noise": 0.01, "con_dropout": 0.2}),
+    ("pusht2", {"action_mode": "absolute", "con_view": "local"}),
+    ("pusht2", {"obs_mode": "both", "image_size": 16}),
+    ("pour2", {"n_beans": 4}),
+    ("pour2", {"n_beans": 4, "con_view": "local", "action_mode": "absolute"}),
+    ("transport_n", {"n_arms": 3}),
+    ("transport_n", {"n_arms": 5, "con_view": "local"}),
+    ("transport_n", {"n_arms": 12}),
+    ("transport_n", {"n_arms": 3, "obs_mode": "rgb", "image_size": 16, "con_view": "local"}),
+]
+
+
+def _id(case):
+    task, options = case
+    return task + "".join(f"-{k}={v}" for k, v in options.items())
+
+
+@pytest.mark.parametrize("case", VARIANTS, ids=[_id(c) for c in VARIANTS])
+def test_pettingzoo_conformance(case):
+    task, options = case
+    parallel_api_test(make(task, **options), num_cycles=12)
+    parallel_seed_test(lambda: make(task, **options), num_cycles=12)
+    api_test(parallel_to_aec(make(task, **options)), num_cycles=12)
+
+
+def test_action_space_is_one_seedable_object():
+    env = make("pusht2")
+    space = env.action_space("arm0")
+    assert env.action_space("arm0") is space
+    space.seed(3)
+    a = space.sample()
+    space.seed(3)
+    np.testing.assert_array_equal(space.sample(), a)
+
+
+@pytest.mark.parametrize("task,option,value,match", [
+    ("pusht2", "max_steps", 0, "max_steps"),
+    ("pusht2", "max_steps", -5, "max_steps"),
+    ("pusht2", "max_steps", 2.5, "max_steps"),
+    ("pusht2", "image_size", 0, "image_size"),
+    ("pusht2", "friction_left", float("nan"), "friction_left"),
+    ("pusht2", "t_mass", -1.0, "t_mass"),
+    ("pusht2", "action_mode", "velocity", "action_mode"),
+    ("pour2", "n_beans", 24.7, "n_beans"),
+    ("pour2", "n_beans", 0, "n_beans"),
+    ("transport_n", "n_arms", 25, "at most 24"),
+    ("transport_n", "n_arms", 3.5, "n_arms"),
+])
+def test_bad_options_are_refused_by_name(task, option, value, match):
+    with pytest.raises(ValueError, match=match):
+        make(task, **{option: value})
+
+
+def test_nan_noise_is_refused():
+    with pytest.raises(ValueError, match="con_noise"):
+        make("pusht2", con_view="local", con_noise=float("nan"))
+
+
+def test_state_before_reset_is_a_clear_error():
+    with pytest.raises(RuntimeError, match="before reset"):
+        make("pusht2").state()
+
+
+def test_step_checks_every_action_before_applying_any():
+    env = make("pusht2")
+    env.reset(seed=0)
+    before = env.targets.copy()
+    with pytest.raises(ValueError, match="arm1.*not finite"):
+        env.step({"arm0": np.array([1.0, 1.0]), "arm1": np.array([np.nan, 0.0])})
+    np.testing.assert_array_equal(env.targets, before)  # arm0's command did not move
+    with pytest.raises(ValueError, match="not live"):
+        env.step({"arm0": np.zeros(2), "arm1": np.zeros(2), "arm7": np.zeros(2)})
+
+
+@pytest.mark.parametrize("con_view", ["shared", "local"])
+def test_absolute_actions_match_delta_actions(con_view):
+    """An expert's episode is the same whether its commands arrive as moves or as targets."""
+    from sheafpolicy.envs import run_expert_episode
+
+    delta = run_expert_episode(make("pusht2", con_view=con_view), 3)
+    absolute = run_expert_episode(make("pusht2", con_view=con_view, action_mode="absolute"), 3)
+    assert delta["success"] and absolute["success"]
+    assert absolute["pos_err"] == pytest.approx(delta["pos_err"], abs=1e-6)
+
+
+def test_hold_action_keeps_the_command_in_either_mode():
+    for mode in ("delta", "absolute"):
+        env = make("pour2", n_beans=4, action_mode=mode, con_view="local")
+        env.reset(seed=0)
+        before = env.targets.copy()
+        env.step({a: env.hold_action(a) for a in env.agents})
+        np.testing.assert_allclose(env.targets, before, atol=1e-9)
