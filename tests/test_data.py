@@ -45,13 +45,34 @@ def test_sequence_windows_pad_with_edge_frames(store):
     np.testing.assert_array_equal(first["obs"]["arm0"]["ego/eef"][:, 0].numpy(), [0, 0])  # padded start
     np.testing.assert_array_equal(first["action"]["arm0"][:, 0].numpy(), [0, 0, 1, 2])
     last = ds[len(ds) - 1]
-    np.testing.assert_array_equal(last["action"]["arm0"][:, 0].numpy(), [100, 101, 102, 102])  # padded end
+    np.testing.assert_array_equal(last["obs"]["arm0"]["ego/eef"][:, 0].numpy(), [100, 101])
+    # no action_mode in the store: displacements, so the steps past the end hold still (zeros)
+    assert ds.action_mode == "delta"
+    np.testing.assert_array_equal(last["action"]["arm0"].numpy(), [[100, 200], [101, 202], [102, 204], [0, 0]])
     assert first["obs"]["arm0"]["con/state"].dtype == torch.float32
     assert first["obs"]["arm0"]["ego/wrist_rgb"].dtype == torch.uint8
     assert first["obs"]["arm0"]["ego/wrist_rgb"].shape == (2, 4, 4, 3)
     norm = ds.normalizer_data()
-    assert norm["obs"]["arm0"]["ego/eef"].shape == (8, 2) and norm["action"]["arm0"].shape == (8, 2)
+    assert norm["obs"]["arm0"]["ego/eef"].shape == (8, 2)
+    # the hold action is a training target, so the normaliser's action range must contain it
+    assert norm["action"]["arm0"].shape == (9, 2) and not norm["action"]["arm0"][-1].any()
     assert ds.meta()["agents"] == ["arm0"]
+
+
+@pytest.mark.parametrize("mode, padded", [("delta", [0, 0]), ("absolute", [102, 204])])
+def test_action_padding_follows_the_action_mode(tmp_path, mode, padded):
+    buf = ReplayBuffer.create(tmp_path / "s.zarr", SCHEMA, {"agents": ["arm0"], "task": "toy", "options": {"action_mode": mode}})
+    buf.append_episode(_episode(3, 100))
+    ds = SequenceDataset(tmp_path / "s.zarr", horizon=6, n_obs_steps=2, n_action_steps=4)
+    last = ds[len(ds) - 1]["action"]["arm0"].numpy()
+    np.testing.assert_array_equal(last, [[100, 200], [101, 202], [102, 204], padded, padded, padded])
+    np.testing.assert_array_equal(ds[0]["action"]["arm0"][0].numpy(), [100, 200])  # before the start: the first action
+    assert ds.action_mode == mode
+    assert len(ds.normalizer_data()["action"]["arm0"]) == (4 if mode == "delta" else 3)
+    bad = ReplayBuffer.create(tmp_path / "b.zarr", SCHEMA, {"agents": ["arm0"], "task": "toy", "options": {"action_mode": "velocity"}})
+    bad.append_episode(_episode(3, 0))
+    with pytest.raises(ValueError, match="action_mode must be one of"):
+        SequenceDataset(tmp_path / "b.zarr", horizon=4, n_obs_steps=2, n_action_steps=2)
 
 
 def test_bad_window_arguments(store):

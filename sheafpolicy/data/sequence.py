@@ -1,8 +1,16 @@
 """Fixed-length training windows over a replay buffer (Diffusion Policy's sequence sampler).
 
 A window of ``horizon`` steps may start ``n_obs_steps - 1`` steps before an episode and end
-``n_action_steps - 1`` steps after it; steps outside the episode repeat its edge frame.
-Item ``k``::
+``n_action_steps - 1`` steps after it; observations outside the episode repeat its edge frame.
+Actions past the episode's end depend on the dataset's action mode (the store's
+``options["action_mode"]``, ``"delta"`` when absent):
+
+* ``"delta"`` (displacements): the hold action, zeros -- repeating the last displacement would
+  teach the policy to keep moving after the task is done;
+* ``"absolute"`` (target positions): the last action repeated, i.e. holding the last target.
+
+Actions before the start repeat the first action (Diffusion Policy's convention; they are never
+executed). Item ``k``::
 
     {"obs":    {"arm0": {"ego/eef": [n_obs_steps, D], "con/state": [n_obs_steps, C], ...}, ...},
      "action": {"arm0": [horizon, A], ...}}
@@ -20,6 +28,17 @@ import torch
 from torch.utils.data import Dataset
 
 from sheafpolicy.data.replay_buffer import ReplayBuffer
+
+#: how a task's actions are read: displacements of the arm, or target positions.
+ACTION_MODES = ("delta", "absolute")
+
+
+def action_mode(meta: dict) -> str:
+    """The action mode of a dataset from its store attributes (``"delta"`` when not recorded)."""
+    mode = (meta.get("options") or {}).get("action_mode", "delta")
+    if mode not in ACTION_MODES:
+        raise ValueError(f"dataset action_mode must be one of {ACTION_MODES}, got {mode!r}")
+    return mode
 
 
 def _agent_keys(keys: list[str], agent: str) -> dict[str, str]:
@@ -52,20 +71,24 @@ class SequenceDataset(Dataset):
         self.obs_keys = {a: _agent_keys(buf.keys, a) for a in agents}
         needed = {k for a in agents for k in self.obs_keys[a].values()} | {f"{a}/action" for a in agents}
         self.arrays = {k: buf.array(k) for k in needed}
-        self.indices = self._window_indices(buf.episode_ends)
+        self.action_mode = action_mode(buf.attrs)
+        self.indices, self.past_end = self._window_indices(buf.episode_ends)
 
-    def _window_indices(self, ends: np.ndarray) -> np.ndarray:
-        """``[N, horizon]`` store rows of every window, edge rows repeated as padding."""
+    def _window_indices(self, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``[N, horizon]`` store rows of every window (edge rows repeated as padding) and the
+        ``[N, horizon]`` mask of the steps past the episode's end."""
         pad_before, pad_after = self.n_obs_steps - 1, self.n_action_steps - 1
-        rows = []
+        rows, past = [], []
         starts = np.concatenate([[0], ends[:-1]])
         offsets = np.arange(self.horizon)
         for s, e in zip(starts, ends):
             first = np.arange(s - pad_before, e - self.horizon + pad_after + 1)
             if len(first) == 0:  # an episode shorter than the window: one padded window
                 first = np.array([s - pad_before])
-            rows.append(np.clip(first[:, None] + offsets[None], s, e - 1))
-        return np.concatenate(rows).astype(np.int64)
+            unclipped = first[:, None] + offsets[None]
+            rows.append(np.clip(unclipped, s, e - 1))
+            past.append(unclipped >= e)
+        return np.concatenate(rows).astype(np.int64), np.concatenate(past)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -80,15 +103,26 @@ class SequenceDataset(Dataset):
         return {
             "obs": {a: {sub: self._tensor(self.arrays[key][obs_rows]) for sub, key in self.obs_keys[a].items()}
                     for a in self.agents},
-            "action": {a: self._tensor(self.arrays[f"{a}/action"][rows]) for a in self.agents},
+            "action": {a: self._action_window(a, k) for a in self.agents},
         }
 
+    def _action_window(self, agent: str, k: int) -> torch.Tensor:
+        actions = self.arrays[f"{agent}/action"][self.indices[k]].astype(np.float32)
+        if self.action_mode == "delta":
+            actions[self.past_end[k]] = 0.0  # hold still after the episode's end
+        return self._tensor(actions)
+
     def normalizer_data(self) -> dict:
-        """Every step of every episode, in the nesting of an item: ``[T_total, ...]`` tensors."""
+        """Every step of every episode, in the nesting of an item: ``[T_total, ...]`` tensors. For
+        ``"delta"`` actions a zero row is appended: the hold action is a training target (the
+        padding), so the action range must contain it."""
+        actions = {a: self.arrays[f"{a}/action"] for a in self.agents}
+        if self.action_mode == "delta":
+            actions = {a: np.concatenate([x, np.zeros_like(x[:1])]) for a, x in actions.items()}
         return {
             "obs": {a: {sub: self._tensor(self.arrays[key]) for sub, key in self.obs_keys[a].items()}
                     for a in self.agents},
-            "action": {a: self._tensor(self.arrays[f"{a}/action"]) for a in self.agents},
+            "action": {a: self._tensor(x) for a, x in actions.items()},
         }
 
     def meta(self) -> dict:

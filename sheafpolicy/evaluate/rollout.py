@@ -27,9 +27,13 @@ __all__ = ["hold_action", "message_hook", "outcome_class", "run_episode", "stack
 
 
 def hold_action(env: Any, agent: str) -> np.ndarray:
-    """The action that keeps ``agent``'s arm still: the env's ``hold_action`` or zeros (displacement actions)."""
+    """The action that keeps ``agent``'s arm still: the env's ``hold_action``, else zeros for
+    displacement actions (``env.action_mode == "delta"``, the default)."""
     if hasattr(env, "hold_action"):
         return np.asarray(env.hold_action(agent), dtype=np.float32)
+    if getattr(env, "action_mode", "delta") != "delta":
+        raise ValueError(f"env {getattr(env, 'name', env)!r} acts with {env.action_mode!r} actions, so holding still "
+                         "needs env.hold_action(agent) (zeros hold only displacement actions)")
     return np.zeros(env.action_space(agent).shape, dtype=np.float32)
 
 
