@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "SheafDiffusionConv": "sheafpolicy.sheaf.conv",
     "ConditionalUnet1D": "sheafpolicy.nn.unet",
+    "ConditionalResidualMLP": "sheafpolicy.nn.mlp_head",
     "EMA": "sheafpolicy.nn.ema",
     "PolicyConfig": "sheafpolicy.policy.config",
     "METHODS": "sheafpolicy.policy.config",

@@ -51,7 +51,7 @@ def normalizer_data(batch):
 
 
 EXPECTED_TERMS = {
-    "cdp": set(), "nddp": set(), "ncddp": {"nc"},
+    "cdp": set(), "nddp": set(), "ncddp": {"nc"}, "ncddp_proj": {"nc"},
     "latenttom": {"nc", "tom", "conf"}, "latenttom_sl": {"nc", "tom", "conf"},
 }
 

@@ -37,6 +37,7 @@ from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
+from sheafpolicy.policy.config import METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import load_config
 
@@ -216,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="sheafpolicy reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", required=True, help="pusht2 or pour2")
     parser.add_argument("--out", default=None, help="output directory (default runs/reproduce_<task>)")
-    parser.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=ALL_METHODS)
+    parser.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=METHODS,
+                        help=f"default: {' '.join(ALL_METHODS)} (the paper's five); also ncddp_proj, the authors' NCDDP")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per seed and condition")
     parser.add_argument("--collect-episodes", type=int, default=200)

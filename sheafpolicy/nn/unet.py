@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["ConditionalUnet1D", "Conv1d", "SinusoidalPosEmb"]
+__all__ = ["ConditionalUnet1D", "Conv1d", "SinusoidalPosEmb", "diffusion_step_encoder"]
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -35,6 +35,11 @@ class SinusoidalPosEmb(nn.Module):
         freqs = torch.exp(torch.arange(half, device=k.device) * (-math.log(10000.0) / (half - 1)))
         angles = k.to(freqs.dtype)[:, None] * freqs[None, :]
         return torch.cat((angles.sin(), angles.cos()), dim=-1)
+
+
+def diffusion_step_encoder(dim: int) -> nn.Sequential:
+    """Diffusion Policy's step embedding ``Linear(Mish(Linear(emb(k))))``: ``[B] -> [B, dim]``."""
+    return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
 
 
 class Conv1d(nn.Conv1d):
@@ -105,9 +110,7 @@ class ConditionalUnet1D(nn.Module):
         if bad:
             raise ValueError(f"every down_dims entry must be divisible by n_groups={n_groups}; got {bad}")
         dsed = diffusion_step_embed_dim
-        self.step_encoder = nn.Sequential(
-            SinusoidalPosEmb(dsed), nn.Linear(dsed, 4 * dsed), nn.Mish(), nn.Linear(4 * dsed, dsed)
-        )
+        self.step_encoder = diffusion_step_encoder(dsed)
         cond_dim = dsed + global_cond_dim
         block = lambda i, o: ConditionalResidualBlock1D(i, o, cond_dim, kernel_size, n_groups)  # noqa: E731
         dims = (input_dim, *down_dims)

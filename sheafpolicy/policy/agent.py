@@ -22,7 +22,7 @@ from sheafpolicy.nn.schedulers import make_noise_scheduler, sample_with_schedule
 from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.policy.config import PolicyConfig
 from sheafpolicy.policy.consensus import local_consensus_step
-from sheafpolicy.policy.observations import prepare_observation
+from sheafpolicy.policy.observations import lowdim_condition, member_lowdim_keys, prepare_observation
 
 __all__ = ["AgentPolicy"]
 
@@ -72,12 +72,17 @@ class AgentPolicy(nn.Module):
     def device(self) -> torch.device:
         return self.normalizer.fitted.device
 
+    def _prepare(self, obs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        c = self.cfg
+        return prepare_observation(obs, c.obs_shapes[self.name], self.normalizer, self.name, c.n_obs_steps,
+                                   c.crop_fraction, self.training, self.device)
+
     def encode(self, obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """``obs {subkey: [B, n_obs_steps, ...]}`` -> ``(h_ego [B, d_ego], h_con [B, d_con])`` (``h_ego`` is
         ``[B, 0]`` for ``ncddp``, whose whole embedding is the consensus one)."""
-        c = self.cfg
-        p = prepare_observation(obs, c.obs_shapes[self.name], self.normalizer, self.name, c.n_obs_steps,
-                                c.crop_fraction, self.training, self.device)
+        return self._encode(self._prepare(obs))
+
+    def _encode(self, p: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         if self.ego_encoder is None:
             h = self.con_encoder(dict(sorted(p.items())))
             return h.new_zeros(h.shape[0], 0), h
@@ -114,8 +119,13 @@ class AgentPolicy(nn.Module):
         """Actions ``[B, n_action_steps, A]`` conditioned on ``[h_ego, h_con]``; ``h_con=None`` uses the
         agent's own consensus embedding (no communication)."""
         c = self.cfg
-        h_ego, own = self.encode(obs)
-        cond = torch.cat([h_ego, own if h_con is None else h_con.to(own)], dim=-1)
+        prepared = self._prepare(obs)
+        h_ego, own = self._encode(prepared)
+        parts = [h_ego, own if h_con is None else h_con.to(own)]
+        keys = member_lowdim_keys(c)[self.index]
+        if c.raw_lowdim_to_head and keys:
+            parts.append(lowdim_condition({self.name: prepared}, keys))
+        cond = torch.cat(parts, dim=-1)
         shape = (cond.shape[0], c.horizon, c.action_dims[self.name])
         x = torch.randn(shape, generator=generator, device=self.device) if noise is None else noise.to(self.device).float()
         x = sample_with_scheduler(self.scheduler, lambda x, k: self.head(x, k, cond), x, c.num_inference_steps, generator)

@@ -15,14 +15,22 @@ from typing import Any
 from sheafpolicy.nn.normalizer import is_image_key
 from sheafpolicy.nn.schedulers import SCHEDULER_KINDS
 
-__all__ = ["PolicyConfig", "METHODS", "PRESETS"]
+__all__ = ["PolicyConfig", "METHODS", "CONSENSUS_METHODS", "HEADS", "PRESETS"]
 
 #: ``cdp``: one centralized policy; ``nddp``: independent agents; ``ncddp``: consensus loss on the
-#: whole embedding; ``latenttom``: ego/con split + L_nc + L_tom + L_conf; ``latenttom_sl``: the
-#: same training, plus sheaf-Laplacian diffusion of the consensus embeddings at inference.
-METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
+#: whole embedding; ``ncddp_proj``: the authors' NCDDP, L_nc (weight 0.01) on a learned linear
+#: projection of the embedding, the head on the unprojected one; ``latenttom``: ego/con split +
+#: L_nc + L_tom + L_conf; ``latenttom_sl``: the same training, plus sheaf-Laplacian diffusion of
+#: the consensus embeddings at inference.
+METHODS = ("cdp", "nddp", "ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
+#: the methods trained with the consensus loss L_nc (and so with a sheaf)
+CONSENSUS_METHODS = ("ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
 MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
+#: learnable maps that L_nc can shrink to zero (docs/method.md, departure 6): refused for CONSENSUS_METHODS
+SHRINKABLE_MAPS = ("diagonal", "general")
 TOM_PREDICTORS = ("per_edge", "shared")
+#: ``unet``: Diffusion Policy's ConditionalUnet1D; ``mlp``: ConditionalResidualMLP (cheaper, low-dim tasks)
+HEADS = ("unet", "mlp")
 
 #: Named size presets; ``"small"`` equals the dataclass defaults.
 PRESETS: dict[str, dict[str, Any]] = {
@@ -57,11 +65,21 @@ class PolicyConfig:
     image_features: int = 32
     num_keypoints: int = 16
     crop_fraction: float = 0.875  # 84 of 96 pixels, as in Diffusion Policy
+    # The head is FiLM-conditioned on [h_ego, h_con], and with raw_lowdim_to_head also on the
+    # normalised low-dim observations themselves (all of the member's low-dim keys, n_obs_steps
+    # frames flattened), Diffusion Policy's conditioning, so the embedding is no bottleneck.
+    raw_lowdim_to_head: bool = False
     # diffusion head
-    down_dims: tuple[int, ...] = (32, 64, 128)
-    kernel_size: int = 5
-    n_groups: int = 8
+    head: str = "unet"  # one of HEADS
+    down_dims: tuple[int, ...] = (32, 64, 128)  # unet
+    kernel_size: int = 5  # unet
+    n_groups: int = 8  # unet
+    mlp_width: int = 256  # mlp: hidden width
+    mlp_blocks: int = 3  # mlp: residual FiLM blocks
     diffusion_step_embed_dim: int = 64
+    # cdp only: widen the head (down_dims, or mlp_width) until the parameter count matches NDDP's
+    # total for the same config (every agent's encoders and head), within a few percent
+    cdp_match_nddp: bool = False
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     sampler: str = "ddim"
@@ -70,7 +88,8 @@ class PolicyConfig:
     tom_predictor: str = "per_edge"  # one psi per direction (paper) or one shared psi conditioned on agent ids
     tom_hidden: tuple[int, ...] = (64,)
     confidence_hidden: int = 32
-    nc_weight: float = 1.0  # alpha
+    nc_weight: float | None = None  # alpha; None: 1.0, or the authors' 0.01 for ncddp_proj
+    nc_projection_dim: int | None = None  # ncddp_proj: output dim of the projection (None: the embedding's)
     tom_weight: float = 0.5
     conf_weight: float = 0.5
     entropy_weight: float = 0.01  # lambda_ent
@@ -84,6 +103,8 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if self.nc_weight is None:
+            self.nc_weight = 0.01 if self.method == "ncddp_proj" else 1.0
         self.agents = [str(a) for a in self.agents]
         if not self.agents or len(set(self.agents)) != len(self.agents):
             raise ValueError(f"agents must be distinct names, got {self.agents}")
@@ -105,7 +126,7 @@ class PolicyConfig:
                     raise ValueError(f"image {a}/{k} must have shape (H, W, 3) or (3, H, W), got {shape}")
                 if not is_image_key(k) and len(shape) != 1:
                     raise ValueError(f"low-dim observation {a}/{k} must have shape (D,), got {shape}")
-            if self.method not in ("cdp", "ncddp"):
+            if self.method not in ("cdp", "ncddp", "ncddp_proj"):
                 for part in ("ego/", "con/"):
                     if not any(k.startswith(part) for k in shapes):
                         raise ValueError(f"method {self.method!r} needs a {part!r} observation for agent {a}")
@@ -120,6 +141,18 @@ class PolicyConfig:
             setattr(self, what, tuple(int(d) for d in getattr(self, what)))
         if self.restriction_maps not in MAP_KINDS:
             raise ValueError(f"restriction_maps must be one of {MAP_KINDS}, got {self.restriction_maps!r}")
+        if self.method in CONSENSUS_METHODS and self.restriction_maps in SHRINKABLE_MAPS:
+            raise ValueError(
+                f"restriction_maps={self.restriction_maps!r} can shrink to zero and so zero L_nc without any agreement; "
+                f"method {self.method!r} trains L_nc, so use 'identity' or 'orthogonal' (docs/method.md, departure 6)"
+            )
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
+        if self.nc_projection_dim is not None and (self.method != "ncddp_proj" or self.nc_projection_dim < 1):
+            raise ValueError(f"nc_projection_dim must be None or >= 1, and only method 'ncddp_proj' has one; got "
+                             f"{self.nc_projection_dim} for {self.method!r}")
+        if self.cdp_match_nddp and self.method != "cdp":
+            raise ValueError(f"cdp_match_nddp is an option of method 'cdp', not {self.method!r}")
         if self.tom_predictor not in TOM_PREDICTORS:
             raise ValueError(f"tom_predictor must be one of {TOM_PREDICTORS}, got {self.tom_predictor!r}")
         if self.sampler not in SCHEDULER_KINDS:
@@ -130,7 +163,7 @@ class PolicyConfig:
             raise ValueError(
                 f"n_obs_steps - 1 + n_action_steps = {self.n_obs_steps - 1 + self.n_action_steps} exceeds horizon {self.horizon}"
             )
-        if self.horizon % 2 ** (len(self.down_dims) - 1):
+        if self.head == "unet" and self.horizon % 2 ** (len(self.down_dims) - 1):
             raise ValueError(f"horizon {self.horizon} must be divisible by 2^(len(down_dims)-1) = {2 ** (len(self.down_dims) - 1)}")
         if not 0 < self.crop_fraction <= 1:
             raise ValueError(f"crop_fraction must be in (0, 1], got {self.crop_fraction}")

@@ -17,7 +17,7 @@ from torch import Tensor
 from sheafpolicy.nn.encoders import crop_images
 from sheafpolicy.nn.normalizer import Normalizer, is_image_key
 
-__all__ = ["image_hw", "crop_size", "prepare_observation"]
+__all__ = ["image_hw", "crop_size", "prepare_observation", "member_lowdim_keys", "lowdim_condition"]
 
 
 def image_hw(shape: tuple[int, ...]) -> tuple[int, int]:
@@ -79,3 +79,16 @@ def prepare_observation(
             x = normalizer.normalize(f"{prefix}/{key}", x.float())
         out[key] = x
     return out
+
+
+def member_lowdim_keys(cfg) -> list[list[tuple[str, str]]]:
+    """Per member of a ``PolicyConfig``'s policy (agent; the one joint network for ``cdp``) the sorted
+    ``(agent, subkey)`` low-dim observations that condition its head with ``raw_lowdim_to_head``."""
+    per_agent = [[(a, k) for k in sorted(cfg.obs_shapes[a]) if not is_image_key(k)] for a in cfg.agents]
+    return [sorted(x for keys in per_agent for x in keys)] if cfg.method == "cdp" else per_agent
+
+
+def lowdim_condition(prepared: Mapping[str, Mapping[str, Tensor]], keys: list[tuple[str, str]]) -> Tensor:
+    """``{agent: prepared observation}`` -> the ``keys``' normalised ``[B, n_obs, D]`` values, each
+    flattened and concatenated: ``[B, sum n_obs * D]``."""
+    return torch.cat([prepared[a][k].flatten(1) for a, k in keys], dim=-1)

@@ -38,6 +38,10 @@ real deployment each agent runs :meth:`AgentPolicy.consensus_step` with what it 
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import itertools
+import json
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -46,19 +50,20 @@ from torch import Tensor, nn
 
 from sheafpolicy.graph import AgentGraph
 from sheafpolicy.nn.encoders import ObservationEncoder
+from sheafpolicy.nn.mlp_head import ConditionalResidualMLP
 from sheafpolicy.nn.normalizer import Normalizer, is_image_key
 from sheafpolicy.nn.schedulers import make_noise_scheduler, sample_with_scheduler
 from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.nn.unet import ConditionalUnet1D
 from sheafpolicy.policy import losses
 from sheafpolicy.policy.agent import AgentPolicy
-from sheafpolicy.policy.config import PolicyConfig
+from sheafpolicy.policy.config import CONSENSUS_METHODS, PolicyConfig
 from sheafpolicy.policy.consensus import local_consensus_step
 from sheafpolicy.policy.modules import SharedToMPredictor, confidence_trunk, tom_predictor
-from sheafpolicy.policy.observations import crop_size, prepare_observation
+from sheafpolicy.policy.observations import crop_size, lowdim_condition, member_lowdim_keys, prepare_observation
 from sheafpolicy.sheaf import CellularSheaf
 
-__all__ = ["LatentToMPolicy", "MessageHook"]
+__all__ = ["LatentToMPolicy", "MessageHook", "parameter_count"]
 
 #: ``hook(round, {(u, v): h_u}) -> delivered messages`` (see the module docstring).
 MessageHook = Callable[[int, dict[tuple[int, int], Tensor]], Mapping[tuple[int, int], Tensor]]
@@ -67,6 +72,104 @@ MessageHook = Callable[[int, dict[tuple[int, int], Tensor]], Mapping[tuple[int, 
 def _graph(cfg: PolicyConfig) -> AgentGraph:
     edges = torch.tensor(cfg.edges, dtype=torch.long).reshape(-1, 2).T
     return AgentGraph(edges, num_nodes=cfg.num_agents)
+
+
+def _embedding_dims(cfg: PolicyConfig, split: bool) -> tuple[list[int], list[int]]:
+    """Per agent ``d_ego`` (0 without an ego/con split) and ``d_con`` (the whole embedding without one)."""
+    ego = [cfg.dim_of("ego_dim", a) if split else 0 for a in cfg.agents]
+    con = [cfg.dim_of("con_dim", a) + (0 if split else cfg.dim_of("ego_dim", a)) for a in cfg.agents]
+    return ego, con
+
+
+def _encoder_shapes(cfg: PolicyConfig, agent: str) -> dict[str, tuple[int, ...]]:
+    """What the encoders see per frame: images as cropped ``(3, h, w)``, low-dim keys as they are."""
+    return {k: (3, *crop_size(s, cfg.crop_fraction)) if is_image_key(k) else s for k, s in cfg.obs_shapes[agent].items()}
+
+
+def _head_widths(cfg: PolicyConfig) -> tuple[int, ...]:
+    """The head's widths: the U-Net's ``down_dims`` or the MLP's ``(mlp_width,)``."""
+    return cfg.down_dims if cfg.head == "unet" else (cfg.mlp_width,)
+
+
+def _make_head(cfg: PolicyConfig, action_dim: int, cond_dim: int, widths: tuple[int, ...]) -> nn.Module:
+    if cfg.head == "mlp":
+        return ConditionalResidualMLP(action_dim, cfg.horizon, cond_dim, cfg.diffusion_step_embed_dim, widths[0], cfg.mlp_blocks)
+    return ConditionalUnet1D(action_dim, cond_dim, cfg.diffusion_step_embed_dim, widths, cfg.kernel_size, cfg.n_groups)
+
+
+def _member_networks(cfg: PolicyConfig, widths: tuple[int, ...]):
+    """``(ego encoders or None, consensus encoders, heads)``, one module per member, before stacking."""
+    split = cfg.method not in ("cdp", "ncddp", "ncddp_proj")
+    ego_dims, con_dims = _embedding_dims(cfg, split)
+    shapes = {a: _encoder_shapes(cfg, a) for a in cfg.agents}
+    raw = [sum(cfg.n_obs_steps * cfg.obs_shapes[a][k][0] for a, k in keys) if cfg.raw_lowdim_to_head else 0
+           for keys in member_lowdim_keys(cfg)]
+    enc = lambda keys, dim: ObservationEncoder(  # noqa: E731
+        keys, cfg.n_obs_steps, dim, cfg.encoder_hidden, cfg.image_width, cfg.image_features, cfg.num_keypoints
+    )
+    if cfg.method == "cdp":
+        joint = {f"{a}/{k}": s for a in cfg.agents for k, s in shapes[a].items()}
+        return None, [enc(joint, sum(con_dims))], [_make_head(cfg, sum(cfg.action_dims.values()), sum(con_dims) + raw[0], widths)]
+    ego = None
+    if split:
+        ego = [enc({k: s for k, s in shapes[a].items() if k.startswith("ego/")}, d) for a, d in zip(cfg.agents, ego_dims)]
+        con_keys = [{k: s for k, s in shapes[a].items() if k.startswith("con/")} for a in cfg.agents]
+    else:
+        con_keys = [shapes[a] for a in cfg.agents]
+    con = [enc(keys, d) for keys, d in zip(con_keys, con_dims)]
+    heads = [_make_head(cfg, cfg.action_dims[a], e + c + r, widths) for a, e, c, r in zip(cfg.agents, ego_dims, con_dims, raw)]
+    return ego, con, heads
+
+
+def _network_size(cfg: PolicyConfig, widths: tuple[int, ...]) -> int:
+    """Parameters of the encoders and heads of ``cfg`` with head ``widths``, built on the meta device (free)."""
+    with torch.device("meta"):
+        ego, con, heads = _member_networks(cfg, widths)
+    return parameter_count([*(ego or []), *con, *heads])
+
+
+def _matched_cdp_widths(cfg: PolicyConfig) -> tuple[int, ...]:
+    """``_matched_widths`` of the config, remembered per process (the search builds ~50 networks, ~2 s)."""
+    return _matched_widths(json.dumps(cfg.to_dict(), sort_keys=True))
+
+
+@functools.lru_cache(maxsize=32)
+def _matched_widths(cfg_json: str) -> tuple[int, ...]:
+    """Head widths for ``cdp`` whose encoder + head parameter count is nearest NDDP's total for the
+    same config: the widths scaled by a common factor (bisection), then moved level by level, by
+    one rounding step each way (every combination), while that brings the count nearer."""
+    cfg = PolicyConfig.from_dict(json.loads(cfg_json))
+    target = _network_size(dataclasses.replace(cfg, method="nddp", cdp_match_nddp=False), _head_widths(cfg))
+    base = _head_widths(cfg)
+    step = cfg.n_groups if cfg.head == "unet" else 8
+    sizes: dict[tuple[int, ...], int] = {}
+
+    def miss(widths: tuple[int, ...]) -> int:
+        if widths not in sizes:
+            sizes[widths] = _network_size(cfg, widths)
+        return abs(sizes[widths] - target)
+
+    scaled = lambda m: tuple(max(step, step * round(w * m / step)) for w in base)  # noqa: E731
+    lo, hi = 0.25, 1.0
+    while _network_size(cfg, scaled(hi)) < target:
+        hi *= 2.0
+    for _ in range(12):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if _network_size(cfg, scaled(mid)) < target else (lo, mid)
+    best = min((scaled(lo), scaled(hi)), key=miss)
+    moves = [m for m in itertools.product((-step, 0, step), repeat=len(base)) if any(m)]
+    while True:
+        trials = [tuple(w + d for w, d in zip(best, m)) for m in moves]
+        trial = min((t for t in trials if min(t) >= step), key=miss, default=best)
+        if miss(trial) >= miss(best):
+            return best
+        best = trial
+
+
+def parameter_count(module: nn.Module | Sequence[nn.Module]) -> int:
+    """Number of parameters of a module (or of several)."""
+    modules = [module] if isinstance(module, nn.Module) else list(module)
+    return sum(p.numel() for m in modules for p in m.parameters())
 
 
 class LatentToMPolicy(nn.Module):
@@ -78,8 +181,8 @@ class LatentToMPolicy(nn.Module):
             raise TypeError(f"LatentToMPolicy needs a PolicyConfig, got {type(cfg).__name__}")
         self.cfg = cfg
         self.graph = _graph(cfg)
-        self.split = cfg.method not in ("cdp", "ncddp")
-        self.uses_sheaf = cfg.method in ("ncddp", "latenttom", "latenttom_sl")
+        self.split = cfg.method not in ("cdp", "ncddp", "ncddp_proj")
+        self.uses_sheaf = cfg.method in CONSENSUS_METHODS
         self.uses_tom = cfg.method in ("latenttom", "latenttom_sl")
         n = cfg.num_agents
         if self.uses_tom and self.graph.num_edges == 0:
@@ -89,34 +192,21 @@ class LatentToMPolicy(nn.Module):
             {f"{a}/{k}": s[0] for a in cfg.agents for k, s in cfg.obs_shapes[a].items() if not is_image_key(k)}
             | {f"{a}/action": cfg.action_dims[a] for a in cfg.agents}
         )
-        self.ego_dims = [cfg.dim_of("ego_dim", a) if self.split else 0 for a in cfg.agents]
-        self.con_dims = [cfg.dim_of("con_dim", a) + (0 if self.split else cfg.dim_of("ego_dim", a)) for a in cfg.agents]
+        self.ego_dims, self.con_dims = _embedding_dims(cfg, self.split)
+        self.head_widths = _matched_cdp_widths(cfg) if cfg.cdp_match_nddp else _head_widths(cfg)
+        ego, con, heads = _member_networks(cfg, self.head_widths)
+        self.ego_encoders = ModuleStack(ego) if ego is not None else None
+        self.con_encoders = ModuleStack(con)
+        self.heads = ModuleStack(heads)
 
-        shapes = {a: {k: self._encoder_shape(s, k) for k, s in cfg.obs_shapes[a].items()} for a in cfg.agents}
-        enc = lambda keys, dim: ObservationEncoder(  # noqa: E731
-            keys, cfg.n_obs_steps, dim, cfg.encoder_hidden, cfg.image_width, cfg.image_features, cfg.num_keypoints
-        )
-        if cfg.method == "cdp":
-            joint = {f"{a}/{k}": s for a in cfg.agents for k, s in shapes[a].items()}
-            self.ego_encoders = None
-            self.con_encoders = ModuleStack([enc(joint, sum(self.con_dims))])
-            self.heads = ModuleStack([self._head(sum(cfg.action_dims.values()), sum(self.con_dims))])
-        else:
-            if self.split:
-                self.ego_encoders = ModuleStack(
-                    [enc({k: s for k, s in shapes[a].items() if k.startswith("ego/")}, d) for a, d in zip(cfg.agents, self.ego_dims)]
-                )
-                con_keys = [{k: s for k, s in shapes[a].items() if k.startswith("con/")} for a in cfg.agents]
-            else:
-                self.ego_encoders = None
-                con_keys = [shapes[a] for a in cfg.agents]
-            self.con_encoders = ModuleStack([enc(keys, d) for keys, d in zip(con_keys, self.con_dims)])
-            self.heads = ModuleStack(
-                [self._head(cfg.action_dims[a], e + c) for a, e, c in zip(cfg.agents, self.ego_dims, self.con_dims)]
-            )
-
+        # ncddp_proj: L_nc acts on a learned linear projection of each agent's embedding
+        self.nc_projections = None
+        sheaf_dims = self.con_dims
+        if cfg.method == "ncddp_proj":
+            sheaf_dims = [cfg.nc_projection_dim or d for d in self.con_dims]
+            self.nc_projections = ModuleStack([nn.Linear(d, p) for d, p in zip(self.con_dims, sheaf_dims)])
         self.sheaf = (
-            CellularSheaf(self.graph, node_dim=self.con_dims, edge_dim=cfg.edge_dim, maps=cfg.restriction_maps)
+            CellularSheaf(self.graph, node_dim=sheaf_dims, edge_dim=cfg.edge_dim, maps=cfg.restriction_maps)
             if self.uses_sheaf
             else None
         )
@@ -135,14 +225,6 @@ class LatentToMPolicy(nn.Module):
         self.train_scheduler = make_noise_scheduler("ddpm", cfg.num_train_timesteps, clip_sample=cfg.clip_sample)
         self.sample_scheduler = make_noise_scheduler(cfg.sampler, cfg.num_train_timesteps, clip_sample=cfg.clip_sample)
         self._inbox: dict[tuple[int, int], Tensor] = {}
-
-    # ------------------------------------------------------------------ construction
-    def _encoder_shape(self, shape: tuple[int, ...], key: str) -> tuple[int, ...]:
-        return (3, *crop_size(shape, self.cfg.crop_fraction)) if is_image_key(key) else shape
-
-    def _head(self, action_dim: int, cond_dim: int) -> ConditionalUnet1D:
-        c = self.cfg
-        return ConditionalUnet1D(action_dim, cond_dim, c.diffusion_step_embed_dim, c.down_dims, c.kernel_size, c.n_groups)
 
     @property
     def device(self) -> torch.device:
@@ -190,6 +272,16 @@ class LatentToMPolicy(nn.Module):
         ``train`` (default: ``self.training``) picks random rather than centre image crops."""
         return self._encode(self._prepare(obs, train=self.training if train is None else train))
 
+    def _conditions(self, h_ego: Sequence[Tensor], h_con: Sequence[Tensor], prepared: list[dict[str, Tensor]]) -> list[Tensor]:
+        """The heads' observation conditions per member: ``[h_ego, h_con]`` and, with
+        ``raw_lowdim_to_head``, the member's normalised low-dim observations, ``[B, G]`` each."""
+        cond = [torch.cat([e, h], dim=-1) for e, h in zip(h_ego, h_con)]
+        if not self.cfg.raw_lowdim_to_head:
+            return cond
+        by_agent = dict(zip(self.cfg.agents, prepared))
+        return [torch.cat([g, lowdim_condition(by_agent, keys)], dim=-1) if keys else g
+                for g, keys in zip(cond, member_lowdim_keys(self.cfg))]
+
     def _encode(self, prepared: list[dict[str, Tensor]]) -> tuple[list[Tensor], list[Tensor]]:
         batched = self.cfg.batched_agents
         if self.cfg.method == "cdp":
@@ -203,6 +295,13 @@ class LatentToMPolicy(nn.Module):
         else:
             h_con = self.con_encoders([(dict(sorted(p.items())),) for p in prepared], batched)
         return [h.new_zeros(h.shape[0], 0) for h in h_con], h_con
+
+    def consensus_features(self, h_con: Sequence[Tensor]) -> list[Tensor]:
+        r"""What ``L_nc`` compares, the sheaf's 0-cochain: ``h_con`` itself, or for ``ncddp_proj`` its
+        learned projection :math:`P_u h_u` (``[B, nc_projection_dim]``), which the heads never see."""
+        if self.nc_projections is None:
+            return list(h_con)
+        return self.nc_projections([(h,) for h in h_con], self.cfg.batched_agents)
 
     def predict_neighbour_ego(self, h_con: Sequence[Tensor]) -> list[Tensor]:
         r""":math:`\psi_{u\to v}(h_u^{con})` for every directed pair of ``self.pairs``: ``[B, d_ego_v]`` each."""
@@ -236,18 +335,19 @@ class LatentToMPolicy(nn.Module):
         if not isinstance(batch, Mapping) or "obs" not in batch or "action" not in batch:
             raise ValueError("compute_loss expects a batch {'obs': ..., 'action': ...}")
         c = self.cfg
-        h_ego, h_con = self.encode(batch["obs"])
+        prepared = self._prepare(batch["obs"], train=self.training)
+        h_ego, h_con = self._encode(prepared)
         targets = self._normalized_actions(batch["action"])
         b = targets[0].shape[0]
         noise = [torch.randn_like(x) for x in targets]
         steps = [torch.randint(0, c.num_train_timesteps, (b,), device=self.device) for _ in targets]
         noisy = [self.train_scheduler.add_noise(x, e, k) for x, e, k in zip(targets, noise, steps)]
-        cond = [torch.cat([e, h], dim=-1) for e, h in zip(h_ego, h_con)]
+        cond = self._conditions(h_ego, h_con, prepared)
         eps = self.heads([(x, k, g) for x, k, g in zip(noisy, steps, cond)], c.batched_agents)
         out = {"diffusion": sum(losses.diffusion_loss(p, e) for p, e in zip(eps, noise))}
         total = out["diffusion"]
         if self.uses_sheaf:
-            out["nc"] = losses.consensus_loss(self.sheaf, h_con)
+            out["nc"] = losses.consensus_loss(self.sheaf, self.consensus_features(h_con))
             total = total + c.nc_weight * out["nc"]
         if self.uses_tom:
             errors = losses.tom_errors(self.predict_neighbour_ego(h_con), [h_ego[v] for v in self.pairs[1].tolist()])
@@ -300,16 +400,15 @@ class LatentToMPolicy(nn.Module):
             ]
         return h
 
-    def _sample(self, h_ego: list[Tensor], h_con: list[Tensor], noise: Mapping | None, generator) -> list[Tensor]:
+    def _sample(self, cond: list[Tensor], noise: Mapping | None, generator) -> list[Tensor]:
         c = self.cfg
-        b = h_con[0].shape[0]
+        b = cond[0].shape[0]
         dims = [sum(c.action_dims.values())] if c.method == "cdp" else [c.action_dims[a] for a in c.agents]
         if noise is None:
             x0 = [torch.randn(b, c.horizon, d, generator=generator, device=self.device) for d in dims]
         else:
             given = [torch.as_tensor(noise[a], device=self.device, dtype=torch.float32) for a in c.agents]
             x0 = [torch.cat(given, dim=-1)] if c.method == "cdp" else given
-        cond = [torch.cat([e, h], dim=-1) for e, h in zip(h_ego, h_con)]
         sizes = [c.horizon * d for d in dims]
 
         def denoise(flat: Tensor, k: Tensor) -> Tensor:
@@ -334,10 +433,11 @@ class LatentToMPolicy(nn.Module):
         ``[n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)`` of each predicted chunk (``return_chunk``:
         the whole ``[B, horizon, A]``). ``noise {agent: [B, horizon, A]}`` fixes the initial samples."""
         c = self.cfg
-        h_ego, h_con = self.encode(obs, train=False)
+        prepared = self._prepare(obs, train=False)
+        h_ego, h_con = self._encode(prepared)
         if c.method == "latenttom_sl":
             h_con = self.exchange(h_con, message_hook)
-        chunks = self._sample(h_ego, h_con, noise, generator)
+        chunks = self._sample(self._conditions(h_ego, h_con, prepared), noise, generator)
         per_agent = chunks[0].split(list(c.action_dims.values()), dim=-1) if c.method == "cdp" else chunks
         start = c.n_obs_steps - 1
         out = {}
