@@ -222,7 +222,7 @@ def test_in_process_episodes_run_on_one_thread(toy_run, monkeypatch):
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        evaluator.evaluate_checkpoint(toy_run, 2, progress=False)
+        evaluator.evaluate_checkpoint(toy_run, 2, lockstep=1, progress=False)
         assert seen == [1, 1] and torch.get_num_threads() == 2  # restored afterwards
     finally:
         torch.set_num_threads(before)
@@ -239,3 +239,71 @@ def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
     assert np.all(gap(after) < gap(before))  # identity maps: the SL rounds shrink the disagreement
     path = plot_consensus_pca(before, after, AGENTS, tmp_path / "pca.png")
     assert path.stat().st_size > 0
+
+
+# ---------------------------------------------------------------- lockstep (vectorised) evaluation
+
+
+def _tiny_policy(method: str, env) -> "torch.nn.Module":
+    from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+
+    shapes = {a: {k: sp.shape for k, sp in env.observation_space(a).items()} for a in env.possible_agents}
+    cfg = PolicyConfig(method=method, agents=list(shapes), edges=[[0, 1]], obs_shapes=shapes, action_dims={a: 2 for a in shapes},
+                       horizon=4, n_obs_steps=2, n_action_steps=2, ego_dim=8, con_dim=8, encoder_hidden=(16,),
+                       down_dims=(8, 16), n_groups=4, diffusion_step_embed_dim=8, num_inference_steps=4,
+                       tom_hidden=(8,), confidence_hidden=8)
+    torch.manual_seed(0)
+    policy = LatentToMPolicy(cfg).eval()
+    g = torch.Generator().manual_seed(0)
+    data = {"obs": {a: {k: 2 * torch.rand(50, *s, generator=g) - 1 for k, s in shapes[a].items()} for a in shapes},
+            "action": {a: 0.2 * torch.rand(50, 2, generator=g) - 0.1 for a in shapes}}
+    policy.fit_normalizer(data)
+    return policy
+
+
+def _assert_same_rows(serial: list[dict], together: list[dict]) -> None:
+    """Equal rows; floats to rounding (batched matmuls round differently, ~1e-6 in the actions)."""
+    assert len(serial) == len(together)
+    for a, b in zip(serial, together):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert b[key] == (pytest.approx(a[key], rel=1e-4, abs=1e-6) if isinstance(a[key], float) else a[key]), key
+
+
+@pytest.mark.parametrize("method", ["cdp", "latenttom_sl"])
+def test_lockstep_episodes_equal_the_serial_loop(method):
+    """K episodes in lockstep (one batched predict_action per step) give each episode the row the
+    serial loop gives it: the same seeds draw the same per-episode noise, faults included."""
+    from sheafpolicy.envs.pusht2 import PushT2Env
+    from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
+
+    envs = [PushT2Env(max_steps=14) for _ in range(4)]
+    policy = _tiny_policy(method, envs[0])
+    faults = parse_faults("arm0=noise:0.05;arm1=freeze:3:4", AGENTS)
+    assert lockstep_exact(policy.cfg, faults)
+    seeds = [11, 12, 13, 14]
+    serial = [run_episode(envs[0], policy, s, 2, 2, faults=faults)[0] for s in seeds]
+    together = [row for row, _ in run_episodes(envs, policy, seeds, 2, 2, faults=faults)]
+    assert len({r["pos_err"] for r in serial}) == 4  # the episodes differ from each other
+    _assert_same_rows(serial, together)
+    for env in envs:
+        env.close()
+    with pytest.raises(ValueError, match="one at a time"):
+        run_episodes(envs[:2], policy, [1, 2], 2, 2, faults=parse_faults("arm1=drop:0.5", AGENTS))
+
+
+def test_lockstep_is_used_only_where_exact(toy_run):
+    from sheafpolicy.evaluate import evaluate_checkpoint
+    from sheafpolicy.evaluate.rollout import lockstep_exact
+    from sheafpolicy.policy import PolicyConfig
+    from sheafpolicy.train.build import load_policy
+
+    cfg = load_policy(toy_run)[0].cfg
+    assert lockstep_exact(cfg, None) and not lockstep_exact(cfg, parse_faults("arm0=drop:0.1", AGENTS))
+    assert not lockstep_exact(PolicyConfig.from_dict({**cfg.to_dict(), "sampler": "ddpm"}), None)
+    together = evaluate_checkpoint(toy_run, 3, progress=False)  # default: lockstep
+    serial = evaluate_checkpoint(toy_run, 3, lockstep=1, progress=False)
+    assert [r["episode"] for r in together] == [0, 1, 2]
+    _assert_same_rows(serial, together)
+    with pytest.raises(ValueError, match="lockstep must be >= 1"):
+        evaluate_checkpoint(toy_run, 3, lockstep=0, progress=False)

@@ -36,11 +36,14 @@ def test_unet_shapes_conditioning_and_divisibility():
 
 @pytest.mark.parametrize("kernel, stride, padding, batch, length", [(5, 1, 2, 1, 16), (3, 2, 1, 2, 8), (1, 1, 0, 1, 4), (5, 1, 2, 64, 16)])
 def test_conv1d_matmul_path_equals_the_convolution(kernel, stride, padding, batch, length):
-    """Small inputs take the unfold + matmul path, large ones the convolution; both equal F.conv1d."""
+    """Small inputs under vmap take the unfold + matmul path, large ones and plain calls the
+    convolution; all equal F.conv1d."""
     torch.manual_seed(0)
     conv = Conv1d(6, 4, kernel, stride, padding)
-    x = torch.randn(batch, 6, length)
-    torch.testing.assert_close(conv(x), torch.nn.functional.conv1d(x, conv.weight, conv.bias, stride, padding))
+    x = torch.randn(3, batch, 6, length)  # 3 members
+    expected = torch.stack([torch.nn.functional.conv1d(xi, conv.weight, conv.bias, stride, padding) for xi in x])
+    torch.testing.assert_close(torch.func.vmap(conv)(x), expected)
+    torch.testing.assert_close(conv(x[0]), expected[0])
 
 
 def test_scheduler_factory_uses_diffusers_with_dp_defaults():

@@ -19,7 +19,7 @@ from typing import Any
 
 import yaml
 
-from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.evaluator import EVAL_SEED, LOCKSTEP, evaluate_checkpoint
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import CheckpointError, atomic_write_text
 
@@ -35,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--videos", type=int, default=1, help="how many episodes to film with --video (default 1)")
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help=f"seed of episode 0 (default {EVAL_SEED})")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    parser.add_argument("--lockstep", type=int, default=LOCKSTEP,
+                        help=f"episodes run together, one batched policy call per step, where that gives the same "
+                             f"per-episode results (DDIM, low-dim, no message drops); 1 = one at a time (default {LOCKSTEP})")
     parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/eval/<faults>)")
     parser.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
     parser.add_argument("--embeddings", action="store_true",
@@ -96,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = evaluate_checkpoint(
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
-            env_overrides=env_options,
+            env_overrides=env_options, lockstep=args.lockstep,
         )
     except (ValueError, TypeError, FileNotFoundError, CheckpointError) as exc:
         print(f"sheafpolicy eval: error: {exc}", file=sys.stderr)

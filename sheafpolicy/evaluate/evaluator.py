@@ -1,8 +1,11 @@
-"""Seeded evaluation of a trained policy: many episodes, optionally in worker processes.
+"""Seeded evaluation of a trained policy: many episodes, in lockstep, optionally in worker processes.
 
 Episode ``k`` uses seed ``seed + k`` for the env's initial state, the policy's sampling noise
-and the faults, so results do not depend on how episodes are spread over workers. Workers
-(``spawn``, one torch thread each) each load the checkpoint once.
+and the faults, so results do not depend on how episodes are spread over workers or batched.
+Where that holds exactly (``rollout.lockstep_exact``: DDIM, low-dim observations, no message
+drops), up to ``lockstep`` episodes run together in one process, K envs with one batched
+``predict_action`` per control step (``rollout.run_episodes``); ``lockstep=1`` runs them one at a
+time. Workers (``spawn``, one torch thread each) each load the checkpoint once.
 """
 
 from __future__ import annotations
@@ -17,25 +20,42 @@ from tqdm.auto import tqdm
 
 from sheafpolicy.envs.video import save_video
 from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
-from sheafpolicy.evaluate.loading import load_run
-from sheafpolicy.evaluate.rollout import run_episode
+from sheafpolicy.evaluate.loading import load_run, make_env_for
+from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
+from sheafpolicy.policy.config import PolicyConfig
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
 
-__all__ = ["EVAL_SEED", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy"]
+__all__ = ["EVAL_SEED", "LOCKSTEP", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy"]
 
 #: evaluation seeds start here, far from the seeds data collection uses (0, 1, ...).
 EVAL_SEED = 100_000
+#: default number of episodes run in lockstep (docs/benchmarks.md: 25 episodes together)
+LOCKSTEP = 25
 
 
-def _episode(env, policy, index: int, seed: int, faults, video_dir: Path | None, n_videos: int) -> dict[str, Any]:
+def _episodes(envs, policy, indices: list[int], seed: int, faults, video_dir: Path | None, n_videos: int) -> list[dict[str, Any]]:
+    """Episodes ``indices`` (seeds ``seed + index``) in lockstep, one env each; one row each."""
     n_obs, n_act = policy.cfg.n_obs_steps, policy.cfg.n_action_steps
-    record = video_dir is not None and index < n_videos
-    row, frames = run_episode(env, policy, seed + index, n_obs, n_act, faults=faults, record=record)
-    row = {"episode": index, **row}
-    if record:
-        video_dir.mkdir(parents=True, exist_ok=True)
-        row["video"] = str(save_video(frames, video_dir / f"episode_{index:03d}.mp4", env.metadata.get("render_fps", 10)))
-    return row
+    record = video_dir is not None and indices[0] < n_videos
+    results = run_episodes(envs[: len(indices)], policy, [seed + i for i in indices], n_obs, n_act, faults=faults, record=record)
+    rows = []
+    for index, env, (row, frames) in zip(indices, envs, results):
+        row = {"episode": index, **row}
+        if record and index < n_videos:
+            video_dir.mkdir(parents=True, exist_ok=True)
+            row["video"] = str(save_video(frames, video_dir / f"episode_{index:03d}.mp4", env.metadata.get("render_fps", 10)))
+        rows.append(row)
+    return rows
+
+
+def _lockstep_groups(episodes: int, lockstep: int, exact: bool, n_videos: int, filming: bool) -> list[list[int]]:
+    """Episode indices split into groups run together: ``lockstep`` at a time where that is exact,
+    else one by one; filmed episodes (the first ``n_videos``) always one by one (one renderer)."""
+    size = max(1, lockstep) if exact else 1
+    first = min(n_videos, episodes) if filming else 0
+    singles = [[k] for k in range(first)]
+    rest = list(range(first, episodes))
+    return singles + [rest[i : i + size] for i in range(0, len(rest), size)]
 
 
 def evaluate_policy(
@@ -48,12 +68,17 @@ def evaluate_policy(
     n_videos: int = 1,
     progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Run ``episodes`` episodes in this process; one row of metrics per episode."""
+    """Run ``episodes`` episodes in this process; one row of metrics per episode. ``env`` is one env
+    or a list of them: with K envs, up to K episodes run in lockstep where that is exact."""
     policy.eval()
+    envs = list(env) if isinstance(env, (list, tuple)) else [env]
     video_dir = None if video_dir is None else Path(video_dir)
+    groups = _lockstep_groups(episodes, len(envs), lockstep_exact(policy.cfg, faults), n_videos, video_dir is not None)
     rows = []
-    for index in tqdm(range(episodes), desc="eval", unit="episode", disable=not progress):
-        rows.append(_episode(env, policy, index, seed, faults, video_dir, n_videos))
+    with tqdm(total=episodes, desc="eval", unit="episode", disable=not progress) as bar:
+        for indices in groups:
+            rows += _episodes(envs, policy, indices, seed, faults, video_dir, n_videos)
+            bar.update(len(indices))
     return rows
 
 
@@ -69,33 +94,40 @@ class EvalJob:
     n_videos: int = 1
     use_ema: bool = True
     env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
+    lockstep: int = LOCKSTEP  # episodes run together where exact; 1 = one at a time
 
     @classmethod
     def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
+        if kwargs.get("lockstep", LOCKSTEP) < 1:
+            raise ValueError(f"lockstep must be >= 1, got {kwargs['lockstep']}")
         video_dir = kwargs.pop("video_dir", None)
         return cls(str(checkpoint), episodes, video_dir=None if video_dir is None else str(video_dir),
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process: (checkpoint, use_ema, env_overrides) -> (policy, env), loaded on first use.
-_LOADED: dict[tuple, tuple[Any, Any]] = {}
+#: per process: (checkpoint, use_ema, env_overrides) -> (policy, envs, dataset meta), loaded on first use.
+_LOADED: dict[tuple, tuple[Any, list[Any], dict]] = {}
 
 
-def _loaded(job: EvalJob) -> tuple[Any, Any]:
+def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
+    """The job's policy and at least ``n_envs`` envs (made on demand, kept for later tasks)."""
     key = (job.checkpoint, job.use_ema, job.env_overrides)
     if key not in _LOADED:
-        policy, env, _ = load_run(job.checkpoint, use_ema=job.use_ema, env_overrides=dict(job.env_overrides))
-        _LOADED[key] = (policy.eval(), env)
-    return _LOADED[key]
+        policy, env, state = load_run(job.checkpoint, use_ema=job.use_ema, env_overrides=dict(job.env_overrides))
+        _LOADED[key] = (policy.eval(), [env], state["dataset_meta"])
+    policy, envs, meta = _LOADED[key]
+    while len(envs) < n_envs:
+        envs.append(make_env_for(meta, **dict(job.env_overrides)))
+    return policy, envs
 
 
-def _run_task(task: tuple[str, EvalJob, int, dict[str, AgentFaults]]) -> tuple[str, dict[str, Any]]:
-    name, job, index, faults = task
-    policy, env = _loaded(job)
+def _run_task(task: tuple[str, EvalJob, list[int], dict[str, AgentFaults]]) -> tuple[str, list[dict[str, Any]]]:
+    name, job, indices, faults = task
+    policy, envs = _loaded(job, len(indices))
     video_dir = None if job.video_dir is None else Path(job.video_dir)
-    return name, _episode(env, policy, index, job.seed, faults, video_dir, job.n_videos)
+    return name, _episodes(envs, policy, indices, job.seed, faults, video_dir, job.n_videos)
 
 
 def _worker_init() -> None:
@@ -109,26 +141,29 @@ def evaluate_jobs(jobs: dict[str, EvalJob], workers: int = 1, progress: bool = T
     """
     tasks = []
     for name, job in jobs.items():
-        agents = load_checkpoint(latest_checkpoint(job.checkpoint))[1]["policy_config"]["agents"]
-        faults = parse_faults(job.faults_spec, agents)
-        tasks += [(name, job, k, faults) for k in range(job.episodes)]
+        policy_config = PolicyConfig.from_dict(load_checkpoint(latest_checkpoint(job.checkpoint))[1]["policy_config"])
+        faults = parse_faults(job.faults_spec, policy_config.agents)
+        exact = lockstep_exact(policy_config, faults)
+        size = min(job.lockstep, -(-job.episodes // max(1, workers)))  # at least one group per worker
+        groups = _lockstep_groups(job.episodes, size, exact, job.n_videos, job.video_dir is not None)
+        tasks += [(name, job, indices, faults) for indices in groups]
     results: dict[str, list[dict[str, Any]]] = {name: [] for name in jobs}
-    bar = tqdm(total=len(tasks), desc="eval", unit="episode", disable=not progress)
+    bar = tqdm(total=sum(len(t[2]) for t in tasks), desc="eval", unit="episode", disable=not progress)
     if workers <= 1 or len(tasks) <= 1:
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # as in the workers: batch-1 inference gains nothing from threads
         try:
             for task in tasks:
-                name, row = _run_task(task)
-                results[name].append(row)
-                bar.update(1)
+                name, rows = _run_task(task)
+                results[name] += rows
+                bar.update(len(rows))
         finally:
             torch.set_num_threads(threads)
     else:
         with multiprocessing.get_context("spawn").Pool(min(workers, len(tasks)), _worker_init) as pool:
-            for name, row in pool.imap_unordered(_run_task, tasks):
-                results[name].append(row)
-                bar.update(1)
+            for name, rows in pool.imap_unordered(_run_task, tasks):
+                results[name] += rows
+                bar.update(len(rows))
     bar.close()
     return {name: sorted(rows, key=lambda r: r["episode"]) for name, rows in results.items()}
 

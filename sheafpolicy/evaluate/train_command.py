@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sheafpolicy.evaluate.evaluator import evaluate_policy
+from sheafpolicy.evaluate.evaluator import LOCKSTEP, evaluate_policy
 from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.report import summarize
 from sheafpolicy.train.checkpoint import CheckpointError
@@ -40,23 +40,25 @@ class RolloutEvaluation:
     """``on_evaluate`` for the trainer: ``(step, policy) -> {metric: mean over episodes}``.
 
     Runs ``episodes`` episodes with seeds ``seed, seed + 1, ...`` (the same ones at every
-    evaluation, so the rows are comparable) in one env made from the dataset's meta.
+    evaluation, so the rows are comparable) in envs made from the dataset's meta, up to
+    ``lockstep`` of them together where that is exact (``sheafpolicy.evaluate.evaluator``).
     """
 
-    def __init__(self, meta: dict[str, Any], episodes: int, seed: int = PERIODIC_EVAL_SEED):
+    def __init__(self, meta: dict[str, Any], episodes: int, seed: int = PERIODIC_EVAL_SEED, lockstep: int = LOCKSTEP):
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
-        self.env = make_env_for(meta)
+        self.envs = [make_env_for(meta) for _ in range(max(1, min(lockstep, episodes)))]
         self.episodes = episodes
         self.seed = seed
 
     def __call__(self, step: int, policy: Any) -> dict[str, float]:
-        rows = evaluate_policy(policy, self.env, self.episodes, seed=self.seed, progress=False)
+        rows = evaluate_policy(policy, self.envs, self.episodes, seed=self.seed, progress=False)
         summary = summarize(rows)
         return {name[: -len("_mean")]: value for name, value in summary.items() if name.endswith("_mean")}
 
     def close(self) -> None:
-        self.env.close()
+        for env in self.envs:
+            env.close()
 
 
 def _dataset_meta(config: TrainConfig) -> dict[str, Any]:

@@ -6,6 +6,12 @@ either batched -- ``torch.func.vmap`` over ``functional_call`` of one template, 
 one set of kernels -- or in a Python loop over parameter slices (the reference the batched path
 is tested against). Members whose structures differ (heterogeneous agents) fall into separate
 groups, each batched on its own.
+
+Without autograd (``torch.no_grad``: inference), both paths run cached standalone copies of the
+members instead, one plain call each: ``vmap`` and ``functional_call`` re-bind every parameter and
+wrap every op on each call, which at batch 1 costs several times the small networks' own work
+(``benchmarks/reference_latency.py``). The copies are rebuilt whenever a stacked tensor changed
+(an optimiser or EMA step, ``load_state_dict``, a move to another device).
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ class _Group(nn.Module):
             self.register_buffer(_slot(name), value.detach().clone())
         self._template = [copy.deepcopy(members[0]).to("meta")]  # a list hides it from nn.Module registration
         self.size = len(members)
+        self._cache: list[nn.Module] = []  # standalone copies for inference (call_cached)
+        self._cache_stamp: tuple | None = None
 
     def tensors(self) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
         return (
@@ -64,6 +72,18 @@ class _Group(nn.Module):
         template = self._template[0]
         params, buffers = self.tensors()
         return vmap(lambda p, b, a: functional_call(template, (p, b), a))(params, buffers, args)
+
+    def _stamp(self) -> tuple:
+        params, buffers = self.tensors()
+        return tuple((id(t), t._version) for t in (*params.values(), *buffers.values()))
+
+    def call_cached(self, i: int, args: tuple) -> Any:
+        """Member ``i`` as a standalone module, copied once per change of the stacked tensors."""
+        stamp = self._stamp()
+        if self._cache_stamp != stamp:
+            self._cache = [self.materialize(j).eval() for j in range(self.size)]
+            self._cache_stamp = stamp
+        return self._cache[i](*args)
 
     def materialize(self, i: int) -> nn.Module:
         module = copy.deepcopy(self._template[0]).to_empty(device=next(iter(self.tensors()[0].values())).device)
@@ -99,7 +119,10 @@ class ModuleStack(nn.Module):
             raise ValueError(f"ModuleStack of {self.size} members got {len(inputs)} inputs")
         out: list[Any] = [None] * self.size
         for group, idx in zip(self.groups, self.group_members):
-            if batched and len(idx) > 1:
+            if not torch.is_grad_enabled():
+                for j, i in enumerate(idx):
+                    out[i] = group.call_cached(j, tuple(inputs[i]))
+            elif batched and len(idx) > 1:
                 stacked = tree_map(lambda *xs: torch.stack(xs), *[tuple(inputs[i]) for i in idx])
                 result = group.call_all(stacked)
                 for j, i in enumerate(idx):

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch._C._functorch import is_batchedtensor  # is x a vmapped tensor; private, in torch since 2.0
 
 __all__ = ["ConditionalUnet1D", "Conv1d", "SinusoidalPosEmb", "diffusion_step_encoder"]
 
@@ -43,16 +44,19 @@ def diffusion_step_encoder(dim: int) -> nn.Sequential:
 
 
 class Conv1d(nn.Conv1d):
-    """``nn.Conv1d`` (groups=1, dilation=1) that runs small inputs (``B * T_out <= matmul_limit``) as
-    unfold + matmul. Same result; on CPU at batch 1 it is several times faster than a convolution,
-    and under ``vmap`` over agents it becomes one ``bmm`` instead of a slow grouped convolution."""
+    """``nn.Conv1d`` (groups=1, dilation=1) that runs small inputs under ``vmap``
+    (``B * T_out <= matmul_limit``) as unfold + matmul. Same result; under ``vmap`` over agents the
+    convolution becomes a slow grouped convolution on this CPU, the matmul one ``bmm``. Outside
+    ``vmap`` (inference runs standalone member copies, ``ModuleStack``) the plain convolution is
+    faster at batch 1 (0.66x the matmul path's time for the [32, 64] U-Net, docs/benchmarks.md)."""
 
     matmul_limit = 128
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
         t_out = (x.shape[-1] + 2 * pad - k) // stride + 1
-        if self.groups != 1 or self.dilation != (1,) or x.shape[0] * t_out > self.matmul_limit:
+        if (self.groups != 1 or self.dilation != (1,) or x.shape[0] * t_out > self.matmul_limit
+                or not is_batchedtensor(x)):
             return super().forward(x)
         cols = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, T_out, k]
         cols = cols.transpose(-2, -3).flatten(-2)  # [B, T_out, C*k]
