@@ -7,6 +7,11 @@ Writes benchmarks/results/policy_speed.json and prints a markdown table.
 
     .venv/bin/python benchmarks/policy_speed.py            # ~6 min on the shared 2-core CPU
     .venv/bin/python benchmarks/policy_speed.py --repeats 1 --agents 2 4   # quicker
+
+``--heads`` instead compares the denoiser heads at the demo's sizes (NDDP, two agents, low-dim
+pusht2 shapes, horizon 8, 4 executed steps, DDIM 10): the ``[32, 64]`` U-Net pair against
+``head="mlp"`` (width 256, 3 blocks), training step at batch 32 and ``predict_action`` at batch 1,
+the two heads' calls alternating; writes ``benchmarks/results/policy_speed_heads.json``.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -70,6 +76,51 @@ def train_step_fn(policy: LatentToMPolicy, batch: dict):
     return step
 
 
+def head_comparison(repeats: int, out: Path, argv: list[str]) -> int:
+    """The ``--heads`` case of the module docstring."""
+    shapes = {a: {"ego/eef": (2,), "con/state": (8,)} for a in ("arm0", "arm1")}
+    policies, batches = {}, {}
+    for head in ("unet", "mlp"):
+        torch.manual_seed(0)
+        cfg = PolicyConfig(method="nddp", agents=list(shapes), edges=[[0, 1]], obs_shapes=shapes, action_dims={a: 2 for a in shapes},
+                           horizon=8, n_obs_steps=2, n_action_steps=4, down_dims=(32, 64), head=head)
+        policies[head] = LatentToMPolicy(cfg)
+        batches[head] = make_batch(cfg, 32)
+    steps = {h: train_step_fn(p.train(), batches[h]) for h, p in policies.items()}
+    obs = {h: {a: {k: v[:1] for k, v in o.items()} for a, o in batches[h]["obs"].items()} for h in policies}
+    times = {(kind, h): [] for kind in ("train", "infer") for h in policies}
+    for h in policies:  # warm-up
+        steps[h]()
+    for _ in range(repeats):
+        for h, p in policies.items():
+            p.train()
+            start = time.perf_counter()
+            steps[h]()
+            times["train", h].append(time.perf_counter() - start)
+            p.eval()
+            start = time.perf_counter()
+            p.predict_action(obs[h])
+            times["infer", h].append(time.perf_counter() - start)
+    rows = []
+    for kind in ("train", "infer"):
+        ratios = [m / u for m, u in zip(times[kind, "mlp"], times[kind, "unet"])]
+        row = {"kind": kind, **{f"{h}_median_ms": 1e3 * statistics.median(times[kind, h]) for h in policies},
+               "mlp_over_unet_median": statistics.median(ratios), "mlp_over_unet_range": [min(ratios), max(ratios)]}
+        rows.append(row)
+        print(f"{kind}: unet {row['unet_median_ms']:.1f} ms, mlp {row['mlp_median_ms']:.1f} ms, "
+              f"mlp / unet {row['mlp_over_unet_median']:.2f}x (range {min(ratios):.2f}-{max(ratios):.2f})")
+    params = {h: sum(q.numel() for q in p.parameters()) for h, p in policies.items()}
+    payload = {"machine": {"description": f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)",
+                           "platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+               "config": "NDDP, 2 agents, horizon 8, U-Net (32, 64) vs mlp 256 x 3, train batch 32, inference batch 1, DDIM 10",
+               "parameters": params, "repeats": repeats, "rows": rows, "command": "benchmarks/policy_speed.py " + " ".join(argv)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
+        json.dump(payload, f, indent=1)
+    os.replace(f.name, out)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8])
@@ -77,10 +128,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-batch-lowdim", type=int, default=32)
     parser.add_argument("--train-batch-image", type=int, default=4)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--heads", action="store_true", help="compare the U-Net and MLP heads instead (module docstring)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.heads:
+        return head_comparison(args.repeats, args.out or RESULTS.with_name("policy_speed_heads.json"), list(argv or sys.argv[1:]))
+    args.out = args.out or RESULTS
 
     cases = []
     for obs in ("lowdim", "image"):
