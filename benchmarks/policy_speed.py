@@ -92,12 +92,14 @@ def head_comparison(repeats: int, out: Path, argv: list[str]) -> int:
     for h in policies:  # warm-up
         steps[h]()
     for _ in range(repeats):
-        for h, p in policies.items():
-            p.train()
+        for h in policies:
             start = time.perf_counter()
             steps[h]()
             times["train", h].append(time.perf_counter() - start)
-            p.eval()
+    for p in policies.values():  # inference after training: the weights stay fixed from here on
+        p.eval()
+    for _ in range(repeats):
+        for h, p in policies.items():
             start = time.perf_counter()
             p.predict_action(obs[h])
             times["infer", h].append(time.perf_counter() - start)

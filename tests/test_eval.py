@@ -111,6 +111,19 @@ def env():
     env.close()
 
 
+def test_hold_action_follows_the_action_mode():
+    from sheafpolicy.evaluate.rollout import hold_action
+
+    space = SimpleNamespace(shape=(2,))
+    delta = SimpleNamespace(name="toy", action_space=lambda agent: space)
+    np.testing.assert_array_equal(hold_action(delta, "arm0"), [0, 0])  # displacements: zeros hold still
+    absolute = SimpleNamespace(name="toy", action_mode="absolute", action_space=lambda agent: space)
+    with pytest.raises(ValueError, match="needs env.hold_action"):
+        hold_action(absolute, "arm0")
+    absolute.hold_action = lambda agent: np.array([0.3, -0.1])
+    np.testing.assert_allclose(hold_action(absolute, "arm0"), [0.3, -0.1])
+
+
 def test_frozen_arm_does_not_move(env):
     policy = ConstantPolicy()
     row, _ = run_episode(env, policy, seed=3, n_obs_steps=2, n_action_steps=1, faults=parse_faults("arm0=freeze:0:8", AGENTS))

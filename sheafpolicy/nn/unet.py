@@ -76,6 +76,11 @@ class Conv1dBlock(nn.Sequential):
             nn.Mish(),
         )
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # the functions directly: two module calls fewer per block (batch-1 inference is call-bound)
+        norm = self[1]
+        return F.mish(F.group_norm(self[0](x), norm.num_groups, norm.weight, norm.bias, norm.eps))
+
 
 class ConditionalResidualBlock1D(nn.Module):
     """``out = conv2(scale(c) * conv1(x) + bias(c)) + res(x)``: ``[B, C_in, T], [B, D] -> [B, C_out, T]``."""
