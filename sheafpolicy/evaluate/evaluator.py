@@ -1,16 +1,18 @@
 """Seeded evaluation of a trained policy: many episodes, in lockstep, optionally in worker processes.
 
 Episode ``k`` uses seed ``seed + k`` for the env's initial state, the policy's sampling noise
-and the faults, so results do not depend on how episodes are spread over workers or batched.
-Where that holds exactly (``rollout.lockstep_exact``: DDIM, low-dim observations, no message
-drops), up to ``lockstep`` episodes run together in one process, K envs with one batched
-``predict_action`` per control step (``rollout.run_episodes``); ``lockstep=1`` runs them one at a
-time. Workers (``spawn``, one torch thread each) each load the checkpoint once.
+and the faults, so results do not depend on how episodes are spread over workers or batched
+(batched matmuls round differently, ~1e-6 in the actions: floats agree to rounding, discrete
+outcomes agreed in every test). Where that holds (``rollout.lockstep_exact``: DDIM, low-dim
+observations, no message drops), up to ``lockstep`` episodes run together in one process, K envs
+with one batched ``predict_action`` per control step (``rollout.run_episodes``); ``lockstep=1``
+runs them one at a time. Workers (``spawn``, one torch thread each) each load the checkpoint once.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import multiprocessing
 from pathlib import Path
 from typing import Any
@@ -20,9 +22,10 @@ from tqdm.auto import tqdm
 
 from sheafpolicy.envs.video import save_video
 from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
-from sheafpolicy.evaluate.loading import load_run, make_env_for
+from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
 from sheafpolicy.policy.config import PolicyConfig
+from sheafpolicy.train.build import load_policy
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
 
 __all__ = ["EVAL_SEED", "LOCKSTEP", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy"]
@@ -41,7 +44,7 @@ def _episodes(envs, policy, indices: list[int], seed: int, faults, video_dir: Pa
     rows = []
     for index, env, (row, frames) in zip(indices, envs, results):
         row = {"episode": index, **row}
-        if record and index < n_videos:
+        if record:
             video_dir.mkdir(parents=True, exist_ok=True)
             row["video"] = str(save_video(frames, video_dir / f"episode_{index:03d}.mp4", env.metadata.get("render_fps", 10)))
         rows.append(row)
@@ -107,17 +110,20 @@ class EvalJob:
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process: (checkpoint, use_ema, env_overrides) -> (policy, envs, dataset meta), loaded on first use.
-_LOADED: dict[tuple, tuple[Any, list[Any], dict]] = {}
+#: per process, loaded on first use: (checkpoint, use_ema) -> (policy, dataset meta), and
+#: (task and options, env_overrides) -> envs, shared by the checkpoints of one task.
+_POLICIES: dict[tuple, tuple[Any, dict]] = {}
+_ENVS: dict[tuple, list[Any]] = {}
 
 
 def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
-    """The job's policy and at least ``n_envs`` envs (made on demand, kept for later tasks)."""
-    key = (job.checkpoint, job.use_ema, job.env_overrides)
-    if key not in _LOADED:
-        policy, env, state = load_run(job.checkpoint, use_ema=job.use_ema, env_overrides=dict(job.env_overrides))
-        _LOADED[key] = (policy.eval(), [env], state["dataset_meta"])
-    policy, envs, meta = _LOADED[key]
+    """The job's policy and at least ``n_envs`` envs of its task (made on demand, kept)."""
+    key = (job.checkpoint, job.use_ema)
+    if key not in _POLICIES:
+        policy, state = load_policy(job.checkpoint, use_ema=job.use_ema)
+        _POLICIES[key] = (policy.eval(), state["dataset_meta"])
+    policy, meta = _POLICIES[key]
+    envs = _ENVS.setdefault((json.dumps([meta["task"], meta.get("options", {})], sort_keys=True), job.env_overrides), [])
     while len(envs) < n_envs:
         envs.append(make_env_for(meta, **dict(job.env_overrides)))
     return policy, envs
