@@ -12,6 +12,11 @@ Writes benchmarks/results/policy_speed.json and prints a markdown table.
 pusht2 shapes, horizon 8, 4 executed steps, DDIM 10): the ``[32, 64]`` U-Net pair against
 ``head="mlp"`` (width 256, 3 blocks), training step at batch 32 and ``predict_action`` at batch 1,
 the two heads' calls alternating; writes ``benchmarks/results/policy_speed_heads.json``.
+
+``--inference-paths`` measures the two inference paths of ``ModuleStack`` (cached standalone
+member copies against one vmapped call) for ``latenttom_sl`` at N = 2, 3, 4, 8 agents (low-dim,
+batch 1, DDIM 10, the default small network), alternating; writes
+``benchmarks/results/policy_speed_inference_paths.json``.
 """
 
 from __future__ import annotations
@@ -123,6 +128,42 @@ def head_comparison(repeats: int, out: Path, argv: list[str]) -> int:
     return 0
 
 
+def inference_paths(repeats: int, out: Path, argv: list[str]) -> int:
+    """The ``--inference-paths`` case of the module docstring."""
+    from sheafpolicy.nn.stacking import ModuleStack
+
+    cases = {}
+    for n in (2, 3, 4, 8):
+        cfg = make_config("latenttom_sl", n, False, True, 10)
+        cases[n] = (LatentToMPolicy(cfg).eval(), make_batch(cfg, 1)["obs"])
+    paths = {"cached": 8, "vmapped": 1}  # ModuleStack.cached_inference_max for each path
+    times = {(n, path): [] for n in cases for path in paths}
+    default = ModuleStack.cached_inference_max
+    try:
+        for _ in range(repeats):
+            for n, (policy, obs) in cases.items():
+                for path, limit in paths.items():
+                    ModuleStack.cached_inference_max = limit
+                    policy.predict_action(obs)  # (re)builds the copies outside the timing
+                    start = time.perf_counter()
+                    policy.predict_action(obs)
+                    times[n, path].append(time.perf_counter() - start)
+    finally:
+        ModuleStack.cached_inference_max = default
+    rows = [{"agents": n, **{f"{path}_median_ms": 1e3 * statistics.median(times[n, path]) for path in paths}} for n in cases]
+    for r in rows:
+        print(f"N={r['agents']}: cached copies {r['cached_median_ms']:.0f} ms, vmapped {r['vmapped_median_ms']:.0f} ms")
+    payload = {"machine": {"description": f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)",
+                           "platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+               "config": "latenttom_sl, low-dim, batch 1, DDIM 10, PolicyConfig defaults (small)", "repeats": repeats,
+               "rows": rows, "command": "benchmarks/policy_speed.py " + " ".join(argv)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
+        json.dump(payload, f, indent=1)
+    os.replace(f.name, out)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8])
@@ -132,9 +173,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--heads", action="store_true", help="compare the U-Net and MLP heads instead (module docstring)")
+    parser.add_argument("--inference-paths", action="store_true", help="compare ModuleStack's two inference paths instead")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.inference_paths:
+        return inference_paths(args.repeats, args.out or RESULTS.with_name("policy_speed_inference_paths.json"), list(argv or sys.argv[1:]))
     if args.heads:
         return head_comparison(args.repeats, args.out or RESULTS.with_name("policy_speed_heads.json"), list(argv or sys.argv[1:]))
     args.out = args.out or RESULTS

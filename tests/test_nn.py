@@ -168,3 +168,23 @@ def test_diffusion_head_overfits_tiny_dataset_with_few_ddim_steps():
         out = sample_with_scheduler(ddim, lambda x, k: net(x, k, cond), torch.randn(4, 8, 2), 8)
     error = (out - trajectories).abs().mean(dim=(1, 2))
     assert float(error.max()) < 0.1, error
+
+
+def test_module_stack_inference_copies_follow_the_weights():
+    """Without autograd, small groups run cached standalone copies; they equal the vmapped call
+    and are rebuilt after the stacked weights change (an optimiser or EMA step)."""
+    torch.manual_seed(0)
+    stack = ModuleStack([torch.nn.Linear(3, 2) for _ in range(2)])
+    inputs = [(torch.randn(4, 3),), (torch.randn(4, 3),)]
+    with torch.no_grad():
+        cached = stack(inputs)
+    vmapped = stack(inputs)
+    for a, b in zip(cached, vmapped):
+        torch.testing.assert_close(a, b)
+    with torch.no_grad():
+        for p in stack.parameters():
+            p.add_(0.5)
+        changed = stack(inputs)
+    for a, b, c in zip(changed, stack(inputs), cached):
+        torch.testing.assert_close(a, b)
+        assert not torch.allclose(a, c)

@@ -7,11 +7,13 @@ one set of kernels -- or in a Python loop over parameter slices (the reference t
 is tested against). Members whose structures differ (heterogeneous agents) fall into separate
 groups, each batched on its own.
 
-Without autograd (``torch.no_grad``: inference), both paths run cached standalone copies of the
-members instead, one plain call each: ``vmap`` and ``functional_call`` re-bind every parameter and
-wrap every op on each call, which at batch 1 costs several times the small networks' own work
-(``benchmarks/reference_latency.py``). The copies are rebuilt whenever a stacked tensor changed
-(an optimiser or EMA step, ``load_state_dict``, a move to another device).
+Without autograd (``torch.no_grad``: inference), groups of at most ``cached_inference_max``
+members run cached standalone copies of the members instead, one plain call each: ``vmap`` and
+``functional_call`` re-bind every parameter and wrap every op on each call, which at batch 1
+costs more than two small networks' own work (``benchmarks/reference_latency.py``), while one
+vmapped call for more members costs about as much as for two (N = 4 and 8 agents ran faster
+vmapped, N = 2 faster as copies: docs/benchmarks.md). The copies are rebuilt whenever a stacked
+tensor changed (an optimiser or EMA step, ``load_state_dict``, a move to another device).
 """
 
 from __future__ import annotations
@@ -99,6 +101,9 @@ class ModuleStack(nn.Module):
     module holding a copy of member ``i``'s current weights.
     """
 
+    #: groups up to this size run cached standalone copies without autograd (module docstring)
+    cached_inference_max = 2
+
     def __init__(self, modules: Sequence[nn.Module]):
         super().__init__()
         if not modules:
@@ -119,7 +124,7 @@ class ModuleStack(nn.Module):
             raise ValueError(f"ModuleStack of {self.size} members got {len(inputs)} inputs")
         out: list[Any] = [None] * self.size
         for group, idx in zip(self.groups, self.group_members):
-            if not torch.is_grad_enabled():
+            if not torch.is_grad_enabled() and len(idx) <= self.cached_inference_max:
                 for j, i in enumerate(idx):
                     out[i] = group.call_cached(j, tuple(inputs[i]))
             elif batched and len(idx) > 1:
