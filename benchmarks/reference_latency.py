@@ -6,7 +6,7 @@ two of Diffusion Policy's own ``ConditionalUnet1D`` (same sizes: input 2, the sa
 width, step embedding 64, kernel 5, 8 groups, FiLM scale + bias) each sampled with diffusers'
 ``DDIMScheduler`` the way ``DiffusionUnetLowdimPolicy.conditional_sample`` does it. The reference
 is not part of this project: fetch ``real-stanford/diffusion_policy`` and pass the directory that
-holds its ``diffusion_policy/`` package (it needs ``einops``)::
+holds its ``diffusion_policy/`` package (it needs ``einops``: ``pip install -e ".[bench]"``)::
 
     .venv/bin/python benchmarks/reference_latency.py --dp-path /path/to/diffusion_policy [--repeats 30]
 
