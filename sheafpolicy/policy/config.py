@@ -23,6 +23,8 @@ __all__ = ["PolicyConfig", "METHODS", "CONSENSUS_METHODS", "HEADS", "PRESETS"]
 #: L_nc + L_tom + L_conf; ``latenttom_sl``: the same training, plus sheaf-Laplacian diffusion of
 #: the consensus embeddings at inference.
 METHODS = ("cdp", "nddp", "ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
+#: the methods without an ego/con split: one encoder per member gives the whole embedding
+WHOLE_EMBEDDING_METHODS = ("cdp", "ncddp", "ncddp_proj")
 #: the methods trained with the consensus loss L_nc (and so with a sheaf)
 CONSENSUS_METHODS = ("ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
 MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
@@ -126,7 +128,7 @@ class PolicyConfig:
                     raise ValueError(f"image {a}/{k} must have shape (H, W, 3) or (3, H, W), got {shape}")
                 if not is_image_key(k) and len(shape) != 1:
                     raise ValueError(f"low-dim observation {a}/{k} must have shape (D,), got {shape}")
-            if self.method not in ("cdp", "ncddp", "ncddp_proj"):
+            if self.method not in WHOLE_EMBEDDING_METHODS:
                 for part in ("ego/", "con/"):
                     if not any(k.startswith(part) for k in shapes):
                         raise ValueError(f"method {self.method!r} needs a {part!r} observation for agent {a}")

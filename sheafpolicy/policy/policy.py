@@ -57,7 +57,7 @@ from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.nn.unet import ConditionalUnet1D
 from sheafpolicy.policy import losses
 from sheafpolicy.policy.agent import AgentPolicy
-from sheafpolicy.policy.config import CONSENSUS_METHODS, PolicyConfig
+from sheafpolicy.policy.config import CONSENSUS_METHODS, WHOLE_EMBEDDING_METHODS, PolicyConfig
 from sheafpolicy.policy.consensus import local_consensus_step
 from sheafpolicy.policy.modules import SharedToMPredictor, confidence_trunk, tom_predictor
 from sheafpolicy.policy.observations import crop_size, lowdim_condition, member_lowdim_keys, prepare_observation
@@ -99,7 +99,7 @@ def _make_head(cfg: PolicyConfig, action_dim: int, cond_dim: int, widths: tuple[
 
 def _member_networks(cfg: PolicyConfig, widths: tuple[int, ...]):
     """``(ego encoders or None, consensus encoders, heads)``, one module per member, before stacking."""
-    split = cfg.method not in ("cdp", "ncddp", "ncddp_proj")
+    split = cfg.method not in WHOLE_EMBEDDING_METHODS
     ego_dims, con_dims = _embedding_dims(cfg, split)
     shapes = {a: _encoder_shapes(cfg, a) for a in cfg.agents}
     raw = [sum(cfg.n_obs_steps * cfg.obs_shapes[a][k][0] for a, k in keys) if cfg.raw_lowdim_to_head else 0
@@ -122,7 +122,7 @@ def _member_networks(cfg: PolicyConfig, widths: tuple[int, ...]):
 
 
 def _network_size(cfg: PolicyConfig, widths: tuple[int, ...]) -> int:
-    """Parameters of the encoders and heads of ``cfg`` with head ``widths``, built on the meta device (free)."""
+    """Parameters of the encoders and heads of ``cfg`` with head ``widths``, built on the meta device (no memory)."""
     with torch.device("meta"):
         ego, con, heads = _member_networks(cfg, widths)
     return parameter_count([*(ego or []), *con, *heads])
@@ -181,7 +181,7 @@ class LatentToMPolicy(nn.Module):
             raise TypeError(f"LatentToMPolicy needs a PolicyConfig, got {type(cfg).__name__}")
         self.cfg = cfg
         self.graph = _graph(cfg)
-        self.split = cfg.method not in ("cdp", "ncddp", "ncddp_proj")
+        self.split = cfg.method not in WHOLE_EMBEDDING_METHODS
         self.uses_sheaf = cfg.method in CONSENSUS_METHODS
         self.uses_tom = cfg.method in ("latenttom", "latenttom_sl")
         n = cfg.num_agents
