@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+import warnings
 
 #: sub-command -> ("module", "description"); each module exposes ``main(argv) -> int``.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -14,6 +15,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("sheafpolicy.evaluate.demo", "the main job on an embedded default"),
     "reproduce": ("sheafpolicy.evaluate.reproduce", "the paper's protocol for one task"),
 }
+
+
+def _one_line(command: str):
+    """``warnings.showwarning`` for a sub-command: ``sheafpolicy <command>: warning: <message>`` on stderr."""
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        kind = "" if category is UserWarning else f" ({category.__name__})"
+        print(f"sheafpolicy {command}: warning{kind}: {' '.join(str(message).split())}", file=sys.stderr)
+
+    return show
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -27,6 +38,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0 if argv else 2
     args = parser.parse_args(argv[:1])
+    warnings.showwarning = _one_line(args.command)
     module = importlib.import_module(COMMANDS[args.command][0])
     return int(module.main(argv[1:]) or 0)
 

@@ -3,14 +3,19 @@ r"""Agent graphs: which robots share a workspace, as a canonical undirected grap
 An :class:`AgentGraph` stores each undirected edge once, as ``(u, v)`` with ``u < v``,
 sorted lexicographically. That order is the edge order of every sheaf built on the
 graph: edge ``e`` of :attr:`AgentGraph.edges` is edge ``e`` of the coboundary.
+
+Edge input, one convention per kind: a torch tensor or a numpy array is PyG's ``[2, E]``
+``edge_index``; a Python sequence is a list of ``(u, v)`` pairs. A 2x2 numpy array that would
+give another graph read as pairs is refused as ambiguous (pass a list of pairs or a tensor).
 """
 
 from __future__ import annotations
 
 import numbers
-from collections.abc import Iterable, Sequence
+from collections.abc import Hashable, Iterable, Sequence
 
 import networkx as nx
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -19,23 +24,34 @@ class AgentGraph:
     r"""An undirected graph of ``N`` agents, with canonical edges.
 
     Args:
-        edge_index (Tensor or sequence of pairs): ``[2, E]`` long tensor in PyG's
-            convention (both directions) or with each edge once; or a list of
+        edge_index (Tensor, ndarray or sequence of pairs): ``[2, E]`` integer tensor or numpy
+            array in PyG's convention (both directions) or with each edge once; or a list of
             ``(u, v)`` pairs. Duplicate and reversed edges are merged.
         num_nodes (int, optional): number of agents. Defaults to ``max(edge_index) + 1``;
             required when the graph has isolated agents beyond the largest id or no edges.
+        drop_self_loops (bool): drop edges ``(u, u)`` (PyG data often has them after
+            ``add_self_loops``) instead of refusing them.
+
+    Attributes:
+        labels (tuple or None): the original node labels of a graph built by
+            :meth:`from_networkx` from nodes other than ``0..N-1`` (node ``i`` was ``labels[i]``).
 
     Shapes:
         - :attr:`edges`: ``[2, E]``, ``edges[0] < edges[1]``, sorted.
         - :attr:`edge_index`: ``[2, 2E]``, both directions (PyG's convention).
 
     Raises:
-        ValueError: for self-loops, negative ids, ids ``>= num_nodes``, a wrong shape or
-            dtype, or an empty node set.
+        ValueError: for self-loops (unless dropped), negative ids, ids ``>= num_nodes``, a wrong
+            shape or dtype, an ambiguous 2x2 numpy array, or an empty node set.
     """
 
-    def __init__(self, edge_index: Tensor | Sequence[Sequence[int]], num_nodes: int | None = None):
+    def __init__(
+        self, edge_index: Tensor | np.ndarray | Sequence[Sequence[int]], num_nodes: int | None = None,
+        drop_self_loops: bool = False,
+    ):
         index = _as_edge_tensor(edge_index)
+        if drop_self_loops:
+            index = index[:, index[0] != index[1]]
         if num_nodes is None:
             if index.numel() == 0:
                 raise ValueError("AgentGraph: num_nodes is required when there are no edges")
@@ -55,23 +71,40 @@ class AgentGraph:
             loops = index[0] == index[1]
             if bool(loops.any()):
                 node = int(index[0, loops][0])
-                raise ValueError(f"AgentGraph: self-loop at node {node}; an agent is not its own neighbour")
+                raise ValueError(
+                    f"AgentGraph: self-loop at node {node}; an agent is not its own neighbour "
+                    "(drop_self_loops=True drops them)"
+                )
         lo, hi = torch.minimum(index[0], index[1]), torch.maximum(index[0], index[1])
         canonical = torch.unique(lo * num_nodes + hi)  # sorted, duplicates merged
         self._num_nodes = num_nodes
         self._edges = torch.stack([canonical // num_nodes, canonical % num_nodes])
+        self.labels: tuple[Hashable, ...] | None = None
 
     # ------------------------------------------------------------------ builders
     @classmethod
-    def from_networkx(cls, graph: nx.Graph) -> AgentGraph:
-        """From a networkx graph whose nodes are ``0..N-1`` (relabel others first)."""
-        nodes = sorted(graph.nodes)
-        if nodes != list(range(len(nodes))):
+    def from_networkx(cls, graph: nx.Graph, drop_self_loops: bool = False) -> AgentGraph:
+        """From a networkx ``Graph`` (a ``DiGraph``'s edges are merged into undirected ones).
+
+        Nodes other than ``0..N-1`` (``grid_2d_graph``'s ``(row, col)`` tuples, names, ...) are
+        numbered in sorted order (insertion order if they do not sort); :attr:`labels` keeps the
+        mapping, ``labels[i]`` being node ``i``'s networkx label. A ``MultiGraph`` is refused.
+        """
+        if graph.is_multigraph():
             raise ValueError(
-                "AgentGraph.from_networkx: nodes must be the integers 0..N-1; "
-                "use networkx.convert_node_labels_to_integers first"
+                "AgentGraph.from_networkx: a MultiGraph can join two agents more than once, an AgentGraph "
+                "keeps one edge per pair; pass networkx.Graph(g) to merge parallel edges"
             )
-        return cls(list(graph.edges), num_nodes=len(nodes))
+        nodes = list(graph.nodes)
+        try:
+            nodes = sorted(nodes)
+        except TypeError:  # labels of mixed types: keep networkx's insertion order
+            pass
+        numbered = nodes == list(range(len(nodes)))
+        index = {label: i for i, label in enumerate(nodes)}
+        out = cls([(index[u], index[v]) for u, v in graph.edges], num_nodes=len(nodes), drop_self_loops=drop_self_loops)
+        out.labels = None if numbered else tuple(nodes)
+        return out
 
     @classmethod
     def complete(cls, n: int) -> AgentGraph:
@@ -135,6 +168,7 @@ class AgentGraph:
         src, dst = self._edges
         return sorted([*dst[src == u].tolist(), *src[dst == u].tolist()])
 
+    @property
     def num_components(self) -> int:
         """Number of connected components (isolated agents count as one each)."""
         return nx.number_connected_components(self.to_networkx())
@@ -150,7 +184,13 @@ class AgentGraph:
         perm = torch.as_tensor(perm, dtype=torch.long)
         if sorted(perm.tolist()) != list(range(self._num_nodes)):
             raise ValueError(f"AgentGraph.relabel: perm must be a permutation of 0..{self._num_nodes - 1}")
-        return AgentGraph(perm[self._edges], num_nodes=self._num_nodes)
+        out = AgentGraph(perm[self._edges], num_nodes=self._num_nodes)
+        if self.labels is not None:
+            labels = [None] * self._num_nodes
+            for i, label in enumerate(self.labels):
+                labels[int(perm[i])] = label
+            out.labels = tuple(labels)
+        return out
 
     def __eq__(self, other: object) -> bool:
         return (
@@ -172,13 +212,30 @@ def _positive(n: int, builder: str) -> int:
     return n
 
 
-def _as_edge_tensor(edge_index: Tensor | Iterable[Sequence[int]]) -> Tensor:
-    """Validate the shape and dtype of an edge list and return it as ``[2, E]`` long."""
+def _as_edge_tensor(edge_index: Tensor | np.ndarray | Iterable[Sequence[int]]) -> Tensor:
+    """Validate the shape and dtype of an edge list and return it as ``[2, E]`` long (module docstring)."""
+    if isinstance(edge_index, np.ndarray):
+        if not np.issubdtype(edge_index.dtype, np.integer):
+            raise ValueError(f"AgentGraph: edge_index must be an integer array, got dtype {edge_index.dtype}")
+        if edge_index.shape == (2, 2):
+            as_index, as_pairs = (sorted({tuple(sorted(e)) for e in m.tolist()}) for m in (edge_index.T, edge_index))
+            if as_index != as_pairs:
+                raise ValueError(
+                    f"AgentGraph: a 2x2 numpy edge array is ambiguous: as [2, E] its edges are {as_index}, as pairs "
+                    f"{as_pairs}; pass a torch [2, E] tensor or a list of (u, v) pairs"
+                )
+        if edge_index.ndim == 2 and edge_index.shape[1] == 2 and edge_index.shape[0] != 2:
+            raise ValueError(
+                f"AgentGraph: edge arrays are [2, E] (PyG's edge_index), got {list(edge_index.shape)}: "
+                "pass its transpose, or a list of (u, v) pairs"
+            )
+        edge_index = torch.from_numpy(np.ascontiguousarray(edge_index))
     if isinstance(edge_index, Tensor):
         if edge_index.dtype.is_floating_point or edge_index.dtype in (torch.bool, torch.complex64, torch.complex128):
             raise ValueError(f"AgentGraph: edge_index must be an integer tensor, got dtype {edge_index.dtype}")
         if edge_index.dim() != 2 or edge_index.shape[0] != 2:
-            raise ValueError(f"AgentGraph: edge_index must have shape [2, E], got {list(edge_index.shape)}")
+            hint = ": pass its transpose (.T)" if edge_index.dim() == 2 and edge_index.shape[1] == 2 else ""
+            raise ValueError(f"AgentGraph: edge_index must have shape [2, E], got {list(edge_index.shape)}{hint}")
         return edge_index.to(torch.long)
     pairs = [tuple(p) for p in edge_index]
     if any(len(p) != 2 for p in pairs):

@@ -56,7 +56,7 @@ def test_fault_sweeps_use_their_own_episode_count(tmp_path, capsys):
     capsys.readouterr()
     # another episode count would mix two protocols in one table: refused
     assert reproduce_main(argv(3)) == 2
-    assert "holds an evaluation of 2 episodes, not 3" in capsys.readouterr().err
+    assert "holds an evaluation with other settings (episodes 2 -> 3)" in capsys.readouterr().err
 
 
 def test_sweep_baseline_uses_the_sweeps_start_states(tmp_path):

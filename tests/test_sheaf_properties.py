@@ -58,7 +58,7 @@ def test_identity_sheaf_is_graph_laplacian_kron_identity(graph, d):
         graph_laplacian[v, u] -= 1
     expected = torch.kron(graph_laplacian, torch.eye(d, dtype=torch.float64))
     assert torch.allclose(sheaf.laplacian_matrix().to_dense(), expected)
-    assert sheaf.cohomology()[0] == d * graph.num_components()
+    assert sheaf.cohomology()[0] == d * graph.num_components
 
 
 @given(sheaves(max_nodes=4, max_dim=3, map_kinds=("diagonal", "orthogonal", "general")))

@@ -6,9 +6,15 @@
 Episode ``k`` of the attempt stream runs with seed ``seed + k``; by default only successful
 demonstrations are stored (attempts continue until ``--episodes`` are stored).  Each
 finished episode is appended at once, so an interrupted run keeps every completed episode
-and ``--resume`` continues where it stopped.  Task options (``--friction asymmetric``,
+and ``--resume`` continues where it stopped, with the store's ``--seed``, ``--keep-failures``
+and task options (giving others is an error).  Task options (``--friction asymmetric``,
 ``--n-arms 4``, ``--obs-mode both`` ...) are passed to ``make(task, ...)`` and stored with
 the expert's statistics in the store's attributes.
+
+One writer at a time: the store is locked (``<out>.lock``) while collecting. An episode is
+appended first and its bookkeeping (``episode_seeds``, ``next_seed``, the expert statistics)
+written after it; an episode whose bookkeeping a kill prevented is dropped on ``--resume`` and
+collected again, so a resumed store equals an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -16,10 +22,13 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from sheafpolicy.data.errors import USER_ERRORS, report
+from sheafpolicy.data.lock import exclusive_lock, store_lock_file
 from sheafpolicy.data.replay_buffer import ReplayBuffer
 
 _ENV = None  # one env per worker process, built on first use
@@ -96,7 +105,7 @@ def _run_star(args):
     return run_episode(*args)
 
 
-def store_attrs(task: str, options: dict, seed: int) -> tuple[dict, dict]:
+def store_attrs(task: str, options: dict, seed: int, keep_failures: bool = False) -> tuple[dict, dict]:
     """(schema, attrs) of a new store, from the spaces of one env built with ``options``.
 
     Nothing is rendered here: an EGL context in the parent would hang forked workers.
@@ -120,6 +129,7 @@ def store_attrs(task: str, options: dict, seed: int) -> tuple[dict, dict]:
         "obs_shapes": {a: {sub: list(sp.shape) for sub, sp in spaces[a].items()} for a in env.possible_agents},
         "action_dims": {a: int(env.action_space(a).shape[0]) for a in env.possible_agents},
         "seed": seed,
+        "keep_failures": keep_failures,
         "next_seed": seed,
         "episode_seeds": [],
         "expert": {"attempts": 0, "successes": 0, "success_rate": None, "metrics": {}},
@@ -140,32 +150,60 @@ def _summarise(stats: dict, info: dict) -> dict:
     return {"attempts": n, "successes": successes, "success_rate": successes / n, "metrics": means}
 
 
-def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: int = 0, resume: bool = False,
-            keep_failures: bool = False, options: dict | None = None, progress: bool = True) -> ReplayBuffer:
-    """Write ``episodes`` expert demonstrations of ``task`` to the store ``out`` (see the module doc)."""
-    from tqdm import tqdm
+def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: int | None = None, resume: bool = False,
+            keep_failures: bool | None = None, options: dict | None = None, progress: bool = True) -> ReplayBuffer:
+    """Write ``episodes`` expert demonstrations of ``task`` to the store ``out`` (see the module doc).
 
+    seed / keep_failures: ``None`` is 0 / False for a new store and the store's own on ``resume``.
+    """
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
-    options = dict(options or {})
     out = Path(out)
+    with exclusive_lock(store_lock_file(out), f"dataset {out}"):
+        return _collect(task, episodes, out, workers, seed, resume, keep_failures, dict(options or {}), progress)
+
+
+def _reopen(out: Path, task: str, options: dict, seed: int | None, keep_failures: bool | None) -> ReplayBuffer:
+    """The store to continue: checked against the given settings, reconciled with its bookkeeping."""
+    buf = ReplayBuffer.open(out, mode="a")
+    attrs = buf.attrs
+    if attrs.get("task") != task:
+        raise ValueError(f"{out} holds task {attrs.get('task')!r}, not {task!r}")
+    stored = attrs["options"]
+    clash = {k: (stored.get(k), v) for k, v in options.items() if stored.get(k) != v}
+    if clash:
+        raise ValueError(f"{out} was collected with other options (stored, given): {clash}")
+    if seed is not None and seed != attrs["seed"]:
+        raise ValueError(f"{out} was collected with --seed {attrs['seed']}, not {seed}; --resume continues its seeds (drop --seed)")
+    stored_keep = attrs.get("keep_failures")  # absent in stores written before it was recorded
+    if keep_failures is not None and stored_keep is not None and keep_failures != stored_keep:
+        raise ValueError(f"{out} was collected {'with' if stored_keep else 'without'} --keep-failures; "
+                         "--resume continues it the same way")
+    if stored_keep is None:
+        buf.update_attrs(keep_failures=bool(keep_failures))
+    buf.trim()
+    recorded = len(attrs["episode_seeds"])
+    if buf.n_episodes > recorded:
+        warnings.warn(f"{out}: {buf.n_episodes - recorded} episode(s) were appended without their bookkeeping "
+                      "(an interrupted collect); dropping them to collect them again", stacklevel=3)
+        buf.truncate(recorded)
+    elif buf.n_episodes < recorded:
+        raise ValueError(f"{out}: its attributes record {recorded} episodes but it holds {buf.n_episodes}; edited by hand?")
+    return buf
+
+
+def _collect(task: str, episodes: int, out: Path, workers: int, seed: int | None, resume: bool,
+             keep_failures: bool | None, options: dict, progress: bool) -> ReplayBuffer:
+    from tqdm import tqdm
+
     if resume and out.exists():
-        buf = ReplayBuffer.open(out, mode="a")
-        attrs = buf.attrs
-        if attrs.get("task") != task:
-            raise ValueError(f"{out} holds task {attrs.get('task')!r}, not {task!r}")
-        stored = attrs["options"]
-        clash = {k: (stored.get(k), v) for k, v in options.items() if stored.get(k) != v}
-        if clash:
-            raise ValueError(f"{out} was collected with other options (stored, given): {clash}")
-        options = stored
-        buf.trim()
+        buf = _reopen(out, task, options, seed, keep_failures)
     else:
-        schema, attrs = store_attrs(task, options, seed)
+        schema, attrs = store_attrs(task, options, 0 if seed is None else seed, bool(keep_failures))
         buf = ReplayBuffer.create(out, schema, attrs)
-        options = attrs["options"]
+    options, keep_failures = buf.attrs["options"], buf.attrs["keep_failures"]
     attrs = buf.attrs
     stats, seeds, next_seed = attrs["expert"], list(attrs["episode_seeds"]), int(attrs["next_seed"])
     bar = tqdm(total=episodes, initial=min(buf.n_episodes, episodes), desc=f"collect {task}", disable=not progress)
@@ -202,18 +240,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, required=True)
     parser.add_argument("--out", required=True, help="path of the .zarr store")
     parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=None, help="seed of the first attempt (default 0; --resume: the store's)")
     parser.add_argument("--resume", action="store_true", help="continue an existing store")
-    parser.add_argument("--keep-failures", action="store_true", help="store failed episodes too")
+    parser.add_argument("--keep-failures", action="store_true", default=None, help="store failed episodes too")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args, rest = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
     try:
         options = parse_task_options(rest)
         buf = collect(args.task, args.episodes, args.out, args.workers, args.seed, args.resume,
                       args.keep_failures, options, progress=not args.quiet)
-    except ValueError as err:
-        print(f"sheafpolicy collect: error: {err}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as err:
+        return report("collect", err)
     stats = buf.attrs["expert"]
     print(f"{args.out}: {buf.n_episodes} episodes, {buf.n_steps} steps; expert success "
           f"{stats['successes']}/{stats['attempts']}")

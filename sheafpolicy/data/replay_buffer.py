@@ -13,19 +13,30 @@ midway leaves every complete episode readable: steps past ``episode_ends[-1]`` b
 unfinished episode, are ignored by readers and dropped by :meth:`ReplayBuffer.trim`.
 Anything else that does not add up (missing keys, wrong dtypes, arrays shorter than the
 episodes claim, missing chunks, non-increasing episode ends) raises ``ValueError``.
+
+Every chunk carries a CRC-32C checksum (zarr's ``crc32c`` codec after ``zstd``): a chunk with
+flipped bytes is a ``ValueError`` naming the array and chunk when it is read (``array``,
+``episode``, and so every ``SequenceDataset``) or by ``open(..., verify=True)``, never wrong
+numbers. :meth:`ReplayBuffer.fingerprint` identifies the episodes a reader sees (their count,
+a hash of ``episode_ends`` and of the attributes); training stores it in every checkpoint.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import os
 from pathlib import Path
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
 
 FORMAT = "sheafpolicy.replay/1"
 _UNSET = -1  # fill value of meta/episode_ends: an end whose write never finished
+#: zstd as zarr's default, then a checksum of the compressed bytes (verified on every read)
+_COMPRESSORS = (ZstdCodec(level=0), Crc32cCodec())
 
 
 def _chunk_rows(shape: tuple[int, ...], dtype) -> int:
@@ -54,8 +65,9 @@ class ReplayBuffer:
         for key, (shape, dtype) in schema.items():
             shape = tuple(int(s) for s in shape)
             group.create_array(f"data/{key}", shape=(0, *shape), chunks=(_chunk_rows(shape, dtype), *shape),
-                               dtype=dtype)
-        group.create_array("meta/episode_ends", shape=(0,), chunks=(1 << 16,), dtype="int64", fill_value=_UNSET)
+                               dtype=dtype, compressors=_COMPRESSORS)
+        group.create_array("meta/episode_ends", shape=(0,), chunks=(1 << 16,), dtype="int64", fill_value=_UNSET,
+                           compressors=_COMPRESSORS)
         keys = {k: {"shape": [int(s) for s in shape], "dtype": np.dtype(dt).str} for k, (shape, dt) in schema.items()}
         group.attrs.update({"format": FORMAT, "keys": keys, **(attrs or {})})
         buf = cls(group, path)
@@ -63,8 +75,9 @@ class ReplayBuffer:
         return buf
 
     @classmethod
-    def open(cls, path: str | os.PathLike, mode: str = "r") -> ReplayBuffer:
-        """Open and validate an existing store (``mode="a"`` to append)."""
+    def open(cls, path: str | os.PathLike, mode: str = "r", verify: bool = False) -> ReplayBuffer:
+        """Open and validate an existing store (``mode="a"`` to append); ``verify=True`` also reads
+        every chunk of the complete episodes (checksums included)."""
         path = Path(path)
         if not path.exists():
             raise ValueError(f"no replay buffer at {path}")
@@ -76,6 +89,8 @@ class ReplayBuffer:
             raise ValueError(f"{path} is not a sheafpolicy replay buffer (attrs['format'] != {FORMAT!r})")
         buf = cls(group, path)
         buf.validate()
+        if verify:
+            buf.verify()
         return buf
 
     def validate(self) -> None:
@@ -86,7 +101,7 @@ class ReplayBuffer:
         ends_arr = self.group["meta/episode_ends"]
         if ends_arr.ndim != 1 or ends_arr.dtype != np.int64:
             raise ValueError(f"{where}: meta/episode_ends must be int64 [E], got {ends_arr.dtype} {ends_arr.shape}")
-        ends = self._committed_ends(ends_arr[:])
+        ends = self._committed_ends(self._read("meta/episode_ends", slice(None)))
         if len(ends) and (ends[0] <= 0 or np.any(np.diff(ends) <= 0)):
             raise ValueError(f"{where}: meta/episode_ends is not strictly increasing and positive: {ends[:10]}...")
         n = int(ends[-1]) if len(ends) else 0
@@ -120,6 +135,32 @@ class ReplayBuffer:
             k -= 1
         return raw[:k].astype(np.int64)
 
+    def _read(self, name: str, rows: slice) -> np.ndarray:
+        """``group[name][rows]``; an undecodable chunk (checksum, decompression) is a ``ValueError``."""
+        try:
+            return self.group[name][rows]
+        except Exception as err:  # zarr / numcodecs raise several types for a corrupted chunk
+            raise ValueError(f"{self.path or 'replay buffer'}: {name} is corrupted (rows {rows.start or 0}..{'end' if rows.stop is None else rows.stop}): "
+                             f"{err}") from None
+
+    def verify(self) -> None:
+        """Read every chunk of the complete episodes; ``ValueError`` naming the first corrupted one."""
+        for key in self.schema:
+            step = self.group[f"data/{key}"].chunks[0]
+            for start in range(0, self.n_steps, step):
+                self._read(f"data/{key}", slice(start, min(start + step, self.n_steps)))
+
+    def fingerprint(self) -> dict:
+        """``{"episodes", "steps", "episode_ends_sha256", "attrs_sha256"}``: what identifies the data a
+        reader sees (equal fingerprints: the same episodes with the same attributes)."""
+        attrs = json.dumps(self.attrs, sort_keys=True, default=str).encode("utf-8")
+        return {
+            "episodes": self.n_episodes,
+            "steps": self.n_steps,
+            "episode_ends_sha256": hashlib.sha256(self._ends.astype("<i8").tobytes()).hexdigest(),
+            "attrs_sha256": hashlib.sha256(attrs).hexdigest(),
+        }
+
     # -- reading ----------------------------------------------------------------------------
     @property
     def episode_ends(self) -> np.ndarray:
@@ -145,14 +186,14 @@ class ReplayBuffer:
         """All complete steps of ``key``: ``[n_steps, ...]``."""
         if key not in self.schema:
             raise ValueError(f"unknown key {key!r}; keys are {self.keys}")
-        return self.group[f"data/{key}"][: self.n_steps]
+        return self._read(f"data/{key}", slice(0, self.n_steps))
 
     def episode(self, i: int) -> dict[str, np.ndarray]:
         if not 0 <= i < self.n_episodes:
             raise ValueError(f"episode {i} out of range [0, {self.n_episodes})")
         start = int(self._ends[i - 1]) if i else 0
         end = int(self._ends[i])
-        return {k: self.group[f"data/{k}"][start:end] for k in self.schema}
+        return {k: self._read(f"data/{k}", slice(start, end)) for k in self.schema}
 
     # -- writing ----------------------------------------------------------------------------
     def trim(self) -> int:
@@ -167,6 +208,14 @@ class ReplayBuffer:
         if ends.shape[0] > self.n_episodes:
             ends.resize((self.n_episodes,))
         return dropped
+
+    def truncate(self, n_episodes: int) -> None:
+        """Keep only the first ``n_episodes`` complete episodes (drop the later ones and their steps)."""
+        if not 0 <= n_episodes <= self.n_episodes:
+            raise ValueError(f"truncate: {n_episodes} is not in [0, {self.n_episodes}]")
+        self._ends = self._ends[:n_episodes]
+        self.group["meta/episode_ends"].resize((n_episodes,))
+        self.trim()
 
     def append_episode(self, episode: dict[str, np.ndarray]) -> None:
         """Append one episode (``key -> [T, ...]``, every schema key, equal ``T >= 1``)."""

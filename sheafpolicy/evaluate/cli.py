@@ -3,8 +3,13 @@
     sheafpolicy eval --ckpt runs/lt --episodes 50 [--faults "arm0=freeze:20:15;arm1=drop:0.5"] [--video]
 
 Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summary.json`` and,
-with ``--video``, MP4s to ``RUN_DIR/eval/<faults or nominal>/`` (or ``--out``), and prints a
-summary table. Fault grammar: see ``sheafpolicy.evaluate.faults``.
+with ``--video``, MP4s to ``RUN_DIR/eval/<settings>/`` (or ``--out``), and prints a summary
+table. The folder name holds every setting that changes the numbers: the faults (or
+``nominal``), the env options, the episode count, a non-default ``--seed`` and ``--no-ema``
+(e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_no-ema``); ``summary.json`` records them
+with the checkpoint and the weights (``ema`` or ``raw``) it evaluated. ``--out`` is checked
+before any episode runs: a file, an unwritable path or a folder holding an evaluation made with
+other settings is refused. Fault grammar: see ``sheafpolicy.evaluate.faults``.
 """
 
 from __future__ import annotations
@@ -14,14 +19,16 @@ import json
 import os
 import re
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.faults import inactive_faults, parse_faults
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
-from sheafpolicy.train.checkpoint import CheckpointError, atomic_write_text
+from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, load_state
+from sheafpolicy.train.config import load_yaml
 
 __all__ = ["main", "summary_table"]
 
@@ -68,12 +75,38 @@ def parse_env_options(items: list[str]) -> dict[str, Any]:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
             raise ValueError(f"--env-option {item!r} is not of the form KEY=VALUE")
-        options[key.strip()] = yaml.safe_load(value)
+        options[key.strip()] = load_yaml(value)
     return options
 
 
 def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "nominal"
+
+
+def output_name(args: argparse.Namespace) -> str:
+    """``RUN_DIR/eval/<this>``: every setting that changes the numbers (module docstring)."""
+    parts = [args.faults or "nominal", *args.env_option, f"{args.episodes}ep"]
+    if args.seed != EVAL_SEED:
+        parts.append(f"seed{args.seed}")
+    if args.no_ema:
+        parts.append("no-ema")
+    return _slug(" ".join(parts))
+
+
+def prepare_output(out: Path, settings: dict[str, Any]) -> None:
+    """Create ``out`` before any work; refuse a file, or a folder with an evaluation of other settings."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    if not os.access(out, os.W_OK):
+        raise PermissionError(13, "Permission denied", str(out))
+    saved = out / "summary.json"
+    if saved.is_file():
+        previous = json.loads(saved.read_text())
+        differ = [f"{k} {previous.get(k)!r} -> {v!r}" for k, v in settings.items() if previous.get(k) != v]
+        if differ:
+            raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}); "
+                             "use another --out or remove it")
 
 
 def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path: Path) -> Path:
@@ -85,27 +118,46 @@ def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path
     return plot_consensus_pca(before, after, policy.cfg.agents, path, title=policy.cfg.method)
 
 
+def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str, Any]:
+    """What the evaluation is made of, checked before any episode: the faults against the agents and
+    the episode length (a fault that cannot act is a warning), the checkpoint and its weights."""
+    from sheafpolicy.train.build import missing_ema
+
+    checkpoint = latest_checkpoint(args.ckpt)
+    state = load_state(checkpoint)
+    if not args.no_ema and not (checkpoint / "ema.safetensors").is_file():
+        raise missing_ema(checkpoint, state)
+    agents = state.get("policy_config", {}).get("agents", [])
+    plan = parse_faults(args.faults, agents)
+    max_steps = {**state.get("dataset_meta", {}).get("options", {}), **env_options}.get("max_steps")
+    if isinstance(max_steps, int):
+        for problem in inactive_faults(plan, max_steps):
+            warnings.warn(f"--faults: {problem}, so it never takes effect", stacklevel=2)
+    return {"faults": args.faults or "none", "env_options": env_options, "episodes": args.episodes, "seed": args.seed,
+            "weights": "raw" if args.no_ema else "ema", **checkpoint_identity(checkpoint)}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
         env_options = parse_env_options(args.env_option)
-        name = " ".join([args.faults or "nominal", *args.env_option])
-        out = Path(args.out) if args.out else Path(args.ckpt) / "eval" / _slug(name)
+        settings = _settings(args, env_options)
+        out = Path(args.out) if args.out else Path(args.ckpt) / "eval" / output_name(args)
+        prepare_output(out, settings)
         rows = evaluate_checkpoint(
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
             env_overrides=env_options,
         )
-    except (ValueError, TypeError, FileNotFoundError, CheckpointError) as exc:
-        print(f"sheafpolicy eval: error: {exc}", file=sys.stderr)
-        return 2
-    summary = summarize(rows)
-    write_csv(rows, out / "episodes.csv")
-    record = {"faults": args.faults or "none", "env_options": env_options, **summary}
-    atomic_write_text(out / "summary.json", json.dumps(record, indent=2) + "\n")
+        summary = summarize(rows)
+        write_csv(rows, out / "episodes.csv")
+        atomic_write_text(out / "summary.json", json.dumps({**settings, **summary}, indent=2) + "\n")
+    except USER_ERRORS as exc:
+        return report("eval", exc)
     print(summary_table({Path(args.ckpt).name: summary}))
+    print(f"weights:             {settings['weights']} of {settings['checkpoint']}")
     print(f"per-episode results: {out / 'episodes.csv'}")
     print(f"summary:             {out / 'summary.json'}")
     if args.video:

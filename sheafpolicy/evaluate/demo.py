@@ -24,6 +24,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.evaluate.cli import summary_table
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, EvalJob, evaluate_jobs
@@ -96,8 +97,9 @@ def _train_side_by_side(configs: dict[str, TrainConfig], out: Path) -> None:
         return
     configs = todo
     context = multiprocessing.get_context("spawn")
+    # a run that holds a config.json continues (or, killed before its first checkpoint, starts over)
     procs = {
-        m: context.Process(target=_train_child, args=(c.to_dict(), str(out / m), steps_done[m] > 0))
+        m: context.Process(target=_train_child, args=(c.to_dict(), str(out / m), (out / m / "config.json").is_file()))
         for m, c in configs.items()
     }
     total = sum(c.steps for c in configs.values())
@@ -205,7 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sheafpolicy demo: error: {out} holds a demo run with another budget; remove it or pass --out NEW_DIR",
               file=sys.stderr)
         return 2
-    run_demo(out, budget, workers=args.workers)
+    try:
+        run_demo(out, budget, workers=args.workers)
+    except USER_ERRORS as exc:
+        return report("demo", exc)
     return 0
 
 

@@ -27,8 +27,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["AgentFaults", "FaultInjector", "format_faults", "parse_faults"]
+__all__ = ["AgentFaults", "FaultInjector", "format_faults", "inactive_faults", "parse_faults"]
 
+#: START, LEN and K count control steps; larger values cannot be meant (and overflow a delay buffer).
+MAX_STEPS = 10**9
 _FAULT_ARITY = {"freeze": 2, "delay": 1, "drop": 1, "noise": 1}
 _FORMAT = "AGENT=FAULT[,FAULT...][;AGENT=...] with FAULT one of freeze:START:LEN, delay:K, drop:P, noise:SIGMA"
 
@@ -61,9 +63,12 @@ class AgentFaults:
 
 def _number(text: str, kind: type, what: str, entry: str) -> Any:
     try:
-        return kind(text)
+        value = kind(text)
     except ValueError:
         raise ValueError(f"fault {entry!r}: {what} must be {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+    if kind is int and value > MAX_STEPS:
+        raise ValueError(f"fault {entry!r}: {what} counts control steps and must be <= {MAX_STEPS}, got {text}")
+    return value
 
 
 def _parse_fault(text: str, faults: dict[str, Any]) -> None:
@@ -125,6 +130,18 @@ def parse_faults(spec: str | None, agents: list[str]) -> dict[str, AgentFaults]:
             seen.add(target)
             plan[target] = AgentFaults(**faults)
     return plan
+
+
+def inactive_faults(plan: dict[str, AgentFaults], max_steps: int) -> list[str]:
+    """The faults of ``plan`` that cannot act in an episode of ``max_steps`` control steps
+    (a freeze that starts after the last step, a delay as long as the episode)."""
+    found = []
+    for agent, faults in plan.items():
+        if faults.freeze_length and faults.freeze_start >= max_steps:
+            found.append(f"{agent}=freeze:{faults.freeze_start}:{faults.freeze_length} starts after the last step ({max_steps - 1})")
+        if faults.delay >= max_steps:
+            found.append(f"{agent}=delay:{faults.delay} is not shorter than the episode ({max_steps} steps)")
+    return found
 
 
 def format_faults(plan: dict[str, AgentFaults]) -> str:

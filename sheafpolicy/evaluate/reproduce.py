@@ -18,7 +18,13 @@ LatentToM+SL. Layout of ``--out``::
     videos/<method>/episode_000.mp4  one rollout of seed 0 (LatentToM+SL if trained), and a frame strip (.png)
 
 A finished training (checkpoint at the last step) or evaluation (its summary.json) is skipped
-on a rerun; an interrupted training resumes from its newest checkpoint.
+on a rerun; an interrupted training resumes from its newest checkpoint. Every cached result is
+keyed by everything that made it: a run directory by its full config (``config.json``), an
+evaluation by its episodes, faults, env options, seed, weights and the checkpoint it evaluated
+(``summary.json``). A rerun with other settings is refused, naming them, instead of reporting
+stale numbers under new labels. The dataset is extended to ``--collect-episodes`` when it holds
+fewer (a store with more is refused). ``steps`` and ``seed`` belong to ``--steps`` / ``--seeds``:
+setting them in ``--config`` or an override is an error.
 """
 
 from __future__ import annotations
@@ -31,14 +37,15 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
-from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
-from sheafpolicy.train.config import load_config
+from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
+from sheafpolicy.train.config import TrainConfig, load_config, parse_overrides, read_config_file
 
 __all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
 
@@ -55,30 +62,72 @@ SWEEPS = {
 CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
 
 
-def _train(run_dir: Path, config) -> float:
-    """Train (or resume, or skip) one run; returns the seconds spent now."""
-    from sheafpolicy.train.cli import train_run
+def _train(run_dir: Path, config: TrainConfig) -> float:
+    """Train (or resume, or skip) one run; returns the seconds spent now.
 
+    A run directory trained with another config (anything but the resumable keys) is refused.
+    """
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.train.build import resolve_config
+    from sheafpolicy.train.cli import train_run
+    from sheafpolicy.train.trainer import config_changes
+
+    config = resolve_config(config, ReplayBuffer.open(config.data).attrs)
+    saved = run_dir / "config.json"
+    if saved.is_file():
+        changes = config_changes(TrainConfig.from_dict(json.loads(saved.read_text())).to_dict(), config.to_dict())
+        if changes:
+            raise ValueError(f"{run_dir} holds a run with another config ({'; '.join(changes)}): "
+                             "remove it or use another --out")
     done = [s for s, _ in list_checkpoints(run_dir)]
     if done and done[-1] >= config.steps:
         return 0.0
-    return train_run(config, run_dir, resume=bool(done))["seconds"]
+    return train_run(config, run_dir, resume=saved.is_file())["seconds"]
 
 
 def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
               env_overrides: dict | None = None) -> dict[str, Any]:
+    """Evaluate the run's newest checkpoint (or return the cached summary made with the same settings)."""
     out = run_dir / "eval" / name
+    settings = {"episodes": episodes, "faults": faults or "none", "env": env_overrides or {}, "seed": EVAL_SEED,
+                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir))}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
-        if summary["episodes"] != episodes:
-            raise ValueError(f"{out} holds an evaluation of {summary['episodes']} episodes, not {episodes}: "
-                             "remove it or pass the episode count it was made with")
+        differ = [f"{k} {summary.get(k)!r} -> {v!r}" for k, v in settings.items() if summary.get(k) != v]
+        if differ:
+            raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
+                             "remove it or pass the settings it was made with")
         return summary
     rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides)
-    summary = {"faults": faults or "none", "env": env_overrides or {}, **summarize(rows)}
+    summary = {**settings, **summarize(rows)}
     write_csv(rows, out / "episodes.csv")
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
+    """Collect ``--collect-episodes`` demonstrations into ``data``, extending a store that holds fewer."""
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.data.collect import collect
+
+    held = ReplayBuffer.open(data).n_episodes if data.exists() else 0
+    if held > args.collect_episodes:
+        raise ValueError(f"{data} holds {held} demonstrations, more than --collect-episodes {args.collect_episodes}: "
+                         f"pass --collect-episodes {held} or use another --out")
+    if held < args.collect_episodes:
+        print(f"collecting {args.collect_episodes - held} expert episodes of {args.task} -> {data} "
+              f"({held} there, {args.collect_episodes} wanted)")
+        collect(args.task, args.collect_episodes, data, workers=args.workers, resume=data.exists(),
+                options={"obs_mode": args.obs_mode})
+
+
+def _refuse_fixed_keys(args: argparse.Namespace) -> None:
+    """``steps`` and ``seed`` come from ``--steps`` / ``--seeds``; a config or override setting them is refused."""
+    given = {"--config": read_config_file(args.config) if args.config else {}, "an override": parse_overrides(args.overrides)}
+    for where, values in given.items():
+        for key, flag in (("steps", "--steps"), ("seed", "--seeds (one run per seed 0..N-1)")):
+            if key in values:
+                raise ValueError(f"{where} sets {key}, which reproduce sets itself: use {flag}")
 
 
 def _success_on_first(run_dir: Path, name: str, episodes: int) -> float:
@@ -118,14 +167,11 @@ def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str
 
 
 def reproduce(args: argparse.Namespace) -> dict[str, Any]:
-    from sheafpolicy.data.collect import collect
-
+    _refuse_fixed_keys(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "dataset.zarr"
-    if not data.exists():
-        print(f"collecting {args.collect_episodes} expert episodes of {args.task} -> {data}")
-        collect(args.task, args.collect_episodes, data, workers=args.workers, seed=0, options={"obs_mode": args.obs_mode})
+    _prepare_dataset(args, data)
     env_options = parse_env_options(args.env_option)
     conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
     results: dict[str, dict[int, dict[str, Any]]] = {}
@@ -242,9 +288,8 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         reproduce(args)
-    except (ValueError, TypeError, FileNotFoundError) as exc:
-        print(f"sheafpolicy reproduce: error: {exc}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as exc:
+        return report("reproduce", exc)
     print(f"done in {(time.perf_counter() - started) / 60:.1f} min")
     return 0
 

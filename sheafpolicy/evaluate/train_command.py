@@ -11,7 +11,9 @@ start at :data:`PERIODIC_EVAL_SEED`, apart from ``sheafpolicy eval``'s, so watch
 select on the final test episodes. ``--resume`` continues from the newest checkpoint with the
 saved config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every``,
 ``keep_checkpoints``, ``eval_every`` and ``eval_episodes`` may change). Bad input exits with
-status 2 and one line naming the problem.
+status 2 and one line naming the problem (so do a busy or unwritable ``--out``, a run already
+in ``--out`` and a non-finite loss). SIGINT / SIGTERM finish the step, write a checkpoint and
+exit with 130 / 143.
 
 The flags, the config and the run itself are ``sheafpolicy.train.cli`` (the train layer may not
 import evaluation); this module only adds the rollouts.
@@ -26,9 +28,10 @@ from typing import Any
 from sheafpolicy.evaluate.evaluator import evaluate_policy
 from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.report import summarize
-from sheafpolicy.train.checkpoint import CheckpointError
+from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.train.cli import parser, prepare_run, train_run
 from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.trainer import TrainingInterrupted
 
 __all__ = ["PERIODIC_EVAL_SEED", "RolloutEvaluation", "main"]
 
@@ -78,9 +81,11 @@ def main(argv: list[str] | None = None) -> int:
         if config.eval_every > 0:
             evaluation = RolloutEvaluation(_dataset_meta(config), config.eval_episodes)
         summary = train_run(config, args.out, resume=args.resume, on_evaluate=evaluation)
-    except (ValueError, TypeError, FileNotFoundError, FileExistsError, CheckpointError) as exc:
-        print(f"sheafpolicy train: error: {exc}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as exc:
+        return report("train", exc)
+    except TrainingInterrupted as exc:
+        print(f"sheafpolicy train: {exc}", file=sys.stderr)
+        return 128 + exc.signum
     finally:
         if evaluation is not None:
             evaluation.close()

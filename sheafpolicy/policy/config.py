@@ -8,6 +8,7 @@ ResNet-18) for GPUs. Loss weights and SL parameters default to the values in NOT
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -118,6 +119,7 @@ class PolicyConfig:
                 setattr(self, what, {a: int(value[a]) for a in self.agents})
         for what in ("encoder_hidden", "down_dims", "tom_hidden"):
             setattr(self, what, tuple(int(d) for d in getattr(self, what)))
+        _check_ranges(self)
         if self.restriction_maps not in MAP_KINDS:
             raise ValueError(f"restriction_maps must be one of {MAP_KINDS}, got {self.restriction_maps!r}")
         if self.tom_predictor not in TOM_PREDICTORS:
@@ -168,3 +170,49 @@ class PolicyConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
         return cls(**{**PRESETS[name], **fields})
+
+
+# ---------------------------------------------------------------- numeric ranges (issue 11)
+
+#: sizes that must be positive ints
+_POSITIVE_INTS = ("horizon", "n_obs_steps", "n_action_steps", "image_width", "image_features", "num_keypoints",
+                  "kernel_size", "n_groups", "diffusion_step_embed_dim", "num_train_timesteps", "confidence_hidden")
+#: loss weights: finite and >= 0
+_WEIGHTS = ("nc_weight", "tom_weight", "conf_weight", "entropy_weight")
+
+
+def _check_ranges(cfg: PolicyConfig) -> None:
+    """Every size a positive int, every weight finite and >= 0, ``sl_eta`` positive and finite:
+    a ``ValueError`` naming the field instead of a torch error (or NaN weights) later."""
+    def positive(name: str, value: Any) -> None:
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"PolicyConfig: {name} must be a positive int, got {value!r}")
+
+    for name in _POSITIVE_INTS:
+        positive(name, getattr(cfg, name))
+    if cfg.kernel_size % 2 == 0:
+        raise ValueError(f"PolicyConfig: kernel_size must be odd (the U-Net keeps the length), got {cfg.kernel_size}")
+    for name in ("ego_dim", "con_dim"):
+        value = getattr(cfg, name)
+        for agent, d in (value.items() if isinstance(value, dict) else [("", value)]):
+            positive(f"{name}[{agent}]" if agent else name, d)
+    if cfg.edge_dim is not None:
+        positive("edge_dim", cfg.edge_dim)
+    for agent, d in cfg.action_dims.items():
+        positive(f"action_dims[{agent}]", d)
+    for name in ("encoder_hidden", "down_dims", "tom_hidden"):
+        for i, d in enumerate(getattr(cfg, name)):
+            positive(f"{name}[{i}]", d)
+    if not cfg.down_dims:
+        raise ValueError("PolicyConfig: down_dims needs at least one level")
+    bad = [d for d in cfg.down_dims if d % cfg.n_groups]
+    if bad:
+        raise ValueError(f"PolicyConfig: every down_dims entry must be divisible by n_groups={cfg.n_groups}; got {bad}")
+    for name in _WEIGHTS:
+        value = getattr(cfg, name)
+        if not (value >= 0 and math.isfinite(value)):
+            raise ValueError(f"PolicyConfig: {name} must be a finite number >= 0, got {value}")
+    if not (cfg.sl_eta > 0 and math.isfinite(cfg.sl_eta)):
+        raise ValueError(f"PolicyConfig: sl_eta must be a positive finite number, got {cfg.sl_eta}")
+    if not (0 < cfg.crop_fraction <= 1):
+        raise ValueError(f"PolicyConfig: crop_fraction must be in (0, 1], got {cfg.crop_fraction}")

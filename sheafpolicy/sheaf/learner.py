@@ -24,7 +24,9 @@ class SheafLearner(nn.Module):
         hidden (int, optional): hidden width of :math:`\Phi` (default: a single linear layer).
 
     Shapes:
-        - **x**: ``[N, C]`` -> a sheaf with maps ``[E, d_e, d]``.
+        - **x**: ``[N, C]``; **graph**: an :class:`AgentGraph` or, as every PyG module takes it, an
+          ``edge_index [2, E']`` (both directions or one; self-loops dropped) on the ``N`` nodes of ``x``
+          -> a sheaf with maps ``[E, d_e, d]``.
     """
 
     def __init__(self, in_channels: int, node_dim: int, edge_dim: int | None = None, kind: str = "general", hidden: int | None = None):
@@ -44,7 +46,13 @@ class SheafLearner(nn.Module):
             layers = [nn.Linear(2 * in_channels, hidden), nn.GELU(), nn.Linear(hidden, sizes[kind])]
         self.phi = nn.Sequential(*layers)
 
-    def forward(self, x: Tensor, graph: AgentGraph) -> CellularSheaf:
+    def forward(self, x: Tensor, graph: AgentGraph | Tensor) -> CellularSheaf:
+        if isinstance(graph, Tensor):
+            if x.dim() != 2:
+                raise ValueError(f"SheafLearner: x must be [N, C], got {list(x.shape)}")
+            graph = AgentGraph(graph.cpu(), num_nodes=x.shape[0], drop_self_loops=True)
+        elif not isinstance(graph, AgentGraph):
+            raise TypeError(f"SheafLearner: graph must be an AgentGraph or an edge_index tensor, got {type(graph).__name__}")
         if x.dim() != 2 or x.shape[0] != graph.num_nodes:
             raise ValueError(f"SheafLearner: x must be [{graph.num_nodes}, C], got {list(x.shape)}")
         edges = graph.edges.to(x.device)

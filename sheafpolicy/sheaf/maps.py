@@ -68,12 +68,12 @@ class IdentityMaps(RestrictionMaps):
     kind = "identity"
 
     def __init__(self, layout: StalkLayout, edges: Tensor):
-        dims = set(layout.node_dims) | set(layout.edge_dims)
+        dims = set(layout.node_dims) | set(layout.edge_dims) | {layout.max_edge_dim}
         if len(dims) != 1:
             u, v = edges[:, 0].tolist() if edges.numel() else (0, 0)
             raise ValueError(
                 "CellularSheaf: identity maps need every node and edge stalk to have the same dim; "
-                f"got node dims {sorted(set(layout.node_dims))} and edge dims {sorted(set(layout.edge_dims))} "
+                f"got node dims {sorted(set(layout.node_dims))} and edge dims {sorted(set(layout.edge_dims) | {layout.max_edge_dim})} "
                 "(use maps='orthogonal', 'diagonal' or 'general' for rectangular maps)"
             )
         super().__init__(layout, edges)
@@ -103,6 +103,8 @@ class OrthogonalMaps(RestrictionMaps):
     def __init__(self, layout: StalkLayout, edges: Tensor, init: str = "identity"):
         node_dims, edge_dims = torch.tensor(layout.node_dims), torch.tensor(layout.edge_dims, dtype=torch.long)
         too_wide = (edge_dims > node_dims[edges].amin(dim=0)).nonzero().flatten() if edges.numel() else []
+        if not edges.numel() and layout.max_edge_dim > layout.max_node_dim:
+            raise ValueError(f"CellularSheaf: orthogonal maps need d_e <= d_u; got edge_dim={layout.max_edge_dim} > {layout.max_node_dim}")
         if len(too_wide):
             e = int(too_wide[0])
             u, v = edges[:, e].tolist()

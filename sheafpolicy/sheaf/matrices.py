@@ -10,6 +10,8 @@ Block rows and columns follow the flat layout: node ``w``'s block starts at
 
     \tilde L = D^{-1/2} L D^{-1/2} \quad(\text{pseudo-inverse root of each block } D_w;
     \text{spectrum in } [0, 2]).
+
+The root has its own backward (:class:`_InverseSqrt`), finite where ``eigh``'s is not.
 """
 
 from __future__ import annotations
@@ -66,12 +68,51 @@ def coboundary_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor) ->
     )
 
 
+class _InverseSqrt(torch.autograd.Function):
+    r"""Pseudo-inverse square root :math:`f(D) = U f(\Lambda) U^\top`, :math:`f(\lambda) = \lambda^{-1/2}`
+    (0 on the kernel), with the Daleckii-Krein backward
+
+    .. math:: \bar D = U \big(K \circ (U^\top \bar F\, U)\big) U^\top, \qquad
+              K_{ij} = \frac{f(\lambda_i) - f(\lambda_j)}{\lambda_i - \lambda_j}
+                     = \frac{-1}{s_i s_j (s_i + s_j)}, \quad s = \sqrt{\lambda},
+
+    whose closed form has no :math:`\lambda_i - \lambda_j` in a denominator: it stays finite and exact
+    when eigenvalues repeat (``torch.linalg.eigh``'s own backward divides by their gaps, NaN at
+    ``D = deg I``: identity-initialised and square orthogonal maps)."""
+
+    @staticmethod
+    def forward(ctx, blocks: Tensor, rtol: float) -> Tensor:
+        values, vectors = torch.linalg.eigh(blocks)
+        cutoff = rtol * values.abs().amax(dim=-1, keepdim=True).clamp_min(1e-30)
+        kept = values > cutoff
+        roots = torch.where(kept, values.clamp_min(1e-30).sqrt(), torch.zeros_like(values))
+        inverse = torch.where(kept, 1.0 / roots.clamp_min(1e-30), torch.zeros_like(values))
+        ctx.save_for_backward(values, vectors, roots, kept)
+        return vectors @ torch.diag_embed(inverse) @ vectors.transpose(-1, -2)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        values, vectors, roots, kept = ctx.saved_tensors
+        s_i, s_j = roots[..., :, None], roots[..., None, :]
+        k_i, k_j = kept[..., :, None], kept[..., None, :]
+        both = k_i & k_j
+        kernel = torch.where(both, -1.0 / (s_i * s_j * (s_i + s_j)).clamp_min(1e-30), torch.zeros_like(s_i * s_j))
+        # one eigenvalue kept, the other on the kernel (f = 0 there): a plain divided difference
+        gap = values[..., :, None] - values[..., None, :]
+        one = k_i ^ k_j
+        inv_i = torch.where(k_i, 1.0 / s_i.clamp_min(1e-30), torch.zeros_like(s_i))
+        inv_j = torch.where(k_j, 1.0 / s_j.clamp_min(1e-30), torch.zeros_like(s_j))
+        safe_gap = torch.where(one, gap, torch.ones_like(gap))
+        kernel = torch.where(one, (inv_i - inv_j) / safe_gap, kernel)
+        inner = vectors.transpose(-1, -2) @ grad @ vectors
+        return vectors @ (kernel * inner) @ vectors.transpose(-1, -2), None
+
+
 def inverse_sqrt_blocks(blocks: Tensor, rtol: float = 1e-6) -> Tensor:
-    """Pseudo-inverse square root of symmetric PSD blocks ``[N, D, D]`` (zero on their kernel)."""
-    values, vectors = torch.linalg.eigh(blocks)
-    cutoff = rtol * values.abs().amax(dim=-1, keepdim=True).clamp_min(1e-30)
-    inv_sqrt = torch.where(values > cutoff, values.clamp_min(1e-30).rsqrt(), torch.zeros_like(values))
-    return vectors @ torch.diag_embed(inv_sqrt) @ vectors.transpose(-1, -2)
+    """Pseudo-inverse square root of symmetric PSD blocks ``[N, D, D]`` (zero on their kernel);
+    differentiable with finite gradients when eigenvalues repeat (:class:`_InverseSqrt`)."""
+    return _InverseSqrt.apply(blocks, rtol)
 
 
 def laplacian_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor, normalized: bool = False) -> Tensor:

@@ -9,13 +9,22 @@ With canonical edges ``e = (u, v)`` and stacked padded maps ``F = [F_u; F_v]: [2
     L x = \delta^\top \delta x.
 
 Cochains carry any leading batch shape: ``x: [..., N, D]``, ``y: [..., E, D_e]``.
-No matrix is ever built; cost is ``O(E D_e D)`` per apply.
+No matrix is ever built; cost is ``O(E D_e D)`` per apply. Maps and cochains of different
+dtypes follow torch's promotion rules (float32 maps with a float64 cochain compute in float64).
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
+
+
+def _promoted(maps: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """``maps`` and ``x`` in their common dtype (``torch.promote_types``), as any torch operator would."""
+    if maps.dtype == x.dtype:
+        return maps, x
+    common = torch.promote_types(maps.dtype, x.dtype)
+    return maps.to(common), x.to(common)
 
 
 def _ends(x: Tensor, edges: Tensor) -> Tensor:
@@ -27,6 +36,7 @@ def coboundary(x: Tensor, edges: Tensor, maps: Tensor | None) -> Tensor:
     """``δx``: ``[..., N, D] -> [..., E, D_e]``."""
     ends = _ends(x, edges)
     if maps is not None:
+        maps, ends = _promoted(maps, ends)
         ends = torch.einsum("seij,...sej->...sei", maps, ends)
     return ends[..., 1, :, :] - ends[..., 0, :, :]
 
@@ -35,8 +45,9 @@ def coboundary_transpose(y: Tensor, edges: Tensor, maps: Tensor | None, num_node
     """``δᵀy``: ``[..., E, D_e] -> [..., N, D]``."""
     signed = torch.stack([-y, y], dim=-3)  # [..., 2, E, D_e]: the tail gets -F_uᵀ y, the head F_vᵀ y
     if maps is not None:
+        maps, signed = _promoted(maps, signed)
         signed = torch.einsum("seij,...sei->...sej", maps, signed)
-    out = y.new_zeros(*y.shape[:-2], num_nodes, signed.shape[-1])
+    out = signed.new_zeros(*y.shape[:-2], num_nodes, signed.shape[-1])
     return out.index_add(-2, edges.reshape(-1), signed.flatten(-3, -2))
 
 

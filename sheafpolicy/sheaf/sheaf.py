@@ -71,8 +71,12 @@ class CellularSheaf(nn.Module):
         return cls(graph, node_dim, edge_dim, maps=(f_u, f_v))
 
     @classmethod
-    def from_data(cls, data, node_dim, edge_dim=None, maps="identity", map_attr: str | None = None, **kwargs) -> CellularSheaf:
+    def from_data(cls, data, node_dim, edge_dim=None, maps="identity", map_attr: str | None = None,
+                  drop_self_loops: bool = False, **kwargs) -> CellularSheaf:
         r"""From a PyG ``Data`` or ``Batch`` (a ``Batch`` is a block-diagonal graph: one sheaf for all).
+
+        ``drop_self_loops=True`` ignores edges ``(u, u)`` (e.g. after ``add_self_loops``); by default
+        they are refused. ``energy(x, batch=data.batch)`` gives the energy of each graph of a ``Batch``.
 
         With ``map_attr``, ``data[map_attr]`` holds one map per *directed* edge
         ``[2E, d_e, d]``: the row of edge ``s -> t`` is :math:`\mathcal{F}_{s \trianglelefteq e}`.
@@ -80,7 +84,7 @@ class CellularSheaf(nn.Module):
         keys themselves, so batching (which concatenates edge attributes without shifting any
         edge permutation) keeps them aligned.
         """
-        graph = AgentGraph(data.edge_index, num_nodes=int(data.num_nodes))
+        graph = AgentGraph(data.edge_index, num_nodes=int(data.num_nodes), drop_self_loops=drop_self_loops)
         if map_attr is None:
             return cls(graph, node_dim, edge_dim, maps=maps, **kwargs)
         directed = data[map_attr]
@@ -153,9 +157,27 @@ class CellularSheaf(nn.Module):
         r""":math:`L x = \delta^\top \delta x`, matrix-free: 0-cochain -> 0-cochain."""
         return self.layout.from_padded(operators.laplacian(self._padded(x), self.edges, self.maps()))
 
-    def energy(self, x: Tensor) -> Tensor:
-        r""":math:`\|\delta x\|^2 = \sum_e \|F_u x_u - F_v x_v\|^2` per batch element: ``[...]`` (the paper's ``L_nc``)."""
-        return operators.coboundary(self._padded(x), self.edges, self.maps()).square().sum((-2, -1))
+    def energy(self, x: Tensor, batch: Tensor | None = None, num_graphs: int | None = None) -> Tensor:
+        r""":math:`\|\delta x\|^2 = \sum_e \|F_u x_u - F_v x_v\|^2` per batch element: ``[...]`` (the paper's ``L_nc``).
+
+        batch: PyG's node-to-graph vector ``[N]`` of a ``Batch`` (``data.batch``); then the energy of
+        each graph, ``[..., B]`` with ``B = num_graphs`` (default ``batch.max() + 1``). An edge
+        belongs to the graph of its endpoints (a ``Batch`` has no edge between graphs).
+        """
+        per_edge = operators.coboundary(self._padded(x), self.edges, self.maps()).square().sum(-1)  # [..., E]
+        if batch is None:
+            return per_edge.sum(-1)
+        batch = torch.as_tensor(batch, dtype=torch.long, device=per_edge.device)
+        if batch.shape != (self.num_nodes,):
+            raise ValueError(f"CellularSheaf.energy: batch must be [{self.num_nodes}] (one graph id per node), got {list(batch.shape)}")
+        graph_u, graph_v = batch[self.edges[0]], batch[self.edges[1]]
+        if bool((graph_u != graph_v).any()):
+            e = int((graph_u != graph_v).nonzero()[0])
+            raise ValueError(f"CellularSheaf.energy: edge {e} joins nodes of graphs {int(graph_u[e])} and {int(graph_v[e])}")
+        if num_graphs is None:
+            num_graphs = int(batch.max()) + 1 if batch.numel() else 0
+        out = per_edge.new_zeros(*per_edge.shape[:-1], num_graphs)
+        return out.index_add(-1, graph_u, per_edge)
 
     def consistency_radius(self, x: Tensor) -> Tensor:
         r"""Largest disagreement over the edges, :math:`\max_e \|(\delta x)_e\|`, per batch element: ``[...]``."""
@@ -248,6 +270,9 @@ class CellularSheaf(nn.Module):
                 (confidence-weighted consensus: a low-confidence agent gets a large ``w`` and moves
                 more, a confident one a small ``w``). ``W = diag(w)`` keeps the same stable bound.
             check_stability (bool): set ``False`` to run an unstable ``eta`` on purpose.
+
+        Each step calls :meth:`laplacian`, so a subclass that overrides it diffuses with its own
+        operator (and ``sheafpolicy.testing.check_diffusion`` tests that operator).
         """
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
             raise ValueError(f"CellularSheaf.diffuse: steps must be an int >= 0, got {steps!r}")
@@ -262,37 +287,46 @@ class CellularSheaf(nn.Module):
                     f"CellularSheaf.diffuse: eta={eta} is unstable; diffusion converges only for "
                     f"0 < eta < 2/lambda_max = {2.0 / lam:.6g} (lambda_max = {lam:.6g})"
                 )
-        h = self._padded(x)
+        self._padded(x)  # checks the cochain's type and shape
         scale = eta
         if weights is not None:
             if weights.shape[-1] != self.num_nodes:
                 raise ValueError(f"CellularSheaf.diffuse: weights must be [..., {self.num_nodes}], got {list(weights.shape)}")
             if bool(((weights < 0) | (weights > 1)).any()):
                 raise ValueError("CellularSheaf.diffuse: weights must lie in [0, 1]")
-            scale = eta * weights[..., None]
-        maps = self.maps()
+            if self.layout.uniform:
+                scale = eta * weights[..., None]
+            else:  # one weight per coordinate of the flat cochain
+                scale = eta * weights.repeat_interleave(torch.tensor(self.node_dims, device=weights.device), dim=-1)
         for _ in range(steps):
-            h = h - scale * operators.laplacian(h, self.edges, maps)
-        return self.layout.from_padded(h)
+            # the public operator, so that a subclass overriding laplacian diffuses with it
+            x = x - scale * self.laplacian(x)
+        return x
 
     # ------------------------------------------------------------- cohomology
     def _dense_coboundary(self) -> Tensor:
         # Cohomology is of the maps' current values: no gradient flows through the SVD.
         return self.coboundary_matrix().to_dense().detach()
 
-    def global_sections(self) -> Tensor:
-        r"""Orthonormal basis of :math:`H^0 = \ker \delta`, columns of ``[sum d_u, dim H⁰]`` (flat layout)."""
-        return cohomology.global_sections(self._dense_coboundary())
+    def global_sections(self, tol: float | None = None) -> Tensor:
+        r"""Orthonormal basis of :math:`H^0 = \ker \delta`, columns of ``[sum d_u, dim H⁰]`` (flat layout).
+        ``tol``: singular values of ``δ`` at or below it count as zero (see :meth:`cohomology`)."""
+        return cohomology.global_sections(self._dense_coboundary(), tol)
 
-    def cohomology(self) -> tuple[int, int]:
-        r"""``(dim H⁰, dim H¹)``; :math:`\dim H^0 - \dim H^1 = \dim C^0 - \dim C^1`."""
-        return cohomology.cohomology_dims(self._dense_coboundary())
+    def cohomology(self, tol: float | None = None) -> tuple[int, int]:
+        r"""``(dim H⁰, dim H¹)``; :math:`\dim H^0 - \dim H^1 = \dim C^0 - \dim C^1`.
 
-    def project(self, x: Tensor) -> Tensor:
-        """The nearest global section to ``x`` (orthogonal projection onto ``ker δ``); same layout as ``x``.
-        Differentiable in ``x`` (the basis is taken at the maps' current values)."""
+        tol: singular values of ``δ`` at or below ``tol`` count as zero. The default is float
+        rounding (``max(shape) * σ_max * eps * 10``), right for exact sheaves; a learned, nearly
+        consistent sheaf needs a looser ``tol`` (e.g. ``1e-3``) to show its approximate sections."""
+        return cohomology.cohomology_dims(self._dense_coboundary(), tol)
+
+    def project(self, x: Tensor, tol: float | None = None) -> Tensor:
+        """The nearest global section to ``x`` (orthogonal projection onto ``ker δ``, ``tol`` as in
+        :meth:`cohomology`); same layout as ``x``. Differentiable in ``x`` (the basis is taken at the
+        maps' current values)."""
         flat = self.flatten(x)
-        basis = self.global_sections().to(flat)
+        basis = self.global_sections(tol).to(flat)
         return self.unflatten(cohomology.project(flat, basis))
 
     def harmonic_extension(self, x: Tensor, boundary_nodes: Sequence[int] | Tensor) -> Tensor:

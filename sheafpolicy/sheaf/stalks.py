@@ -46,9 +46,11 @@ class StalkLayout:
         if edge_dims is None:
             edge_dims = torch.tensor(self.node_dims)[edges].amin(dim=0).tolist() if edges.numel() else []
         self.edge_dims = _dims(edge_dims, edges.shape[1], "edge_dim")
+        # an int edge_dim holds even without edges: the maps are then [0, edge_dim, D], not [0, D, D]
+        shared = _dims(edge_dims, 1, "edge_dim")[0] if isinstance(edge_dims, numbers.Integral) else None
         self.uniform = len(set(self.node_dims)) == 1 and len(set(self.edge_dims)) <= 1
         self.max_node_dim = max(self.node_dims)
-        self.max_edge_dim = max(self.edge_dims, default=self.max_node_dim)
+        self.max_edge_dim = max(self.edge_dims, default=shared if shared is not None else self.max_node_dim)
         nd = torch.tensor(self.node_dims)
         ed = torch.tensor(self.edge_dims, dtype=torch.long)
         #: ``[N, D]`` / ``[E, D_e]`` masks of the coordinates that exist.

@@ -2,6 +2,8 @@ r"""Reusable checks of a sheaf's operators against a dense reference built from 
 
 Each check raises ``AssertionError`` with a message naming the property that failed, so
 they drop into any test runner. Work in float64 (``sheaf.double()``) for tight tolerances.
+:func:`check_operator` checks an operator function of your own (``fn(x) -> L x`` and others)
+against the same reference, without subclassing :class:`~sheafpolicy.CellularSheaf`.
 """
 
 from __future__ import annotations
@@ -41,6 +43,83 @@ def dense_coboundary(sheaf: CellularSheaf) -> Tensor:
 def _random_cochain(sheaf: CellularSheaf, batch: int, dtype, generator=None) -> Tensor:
     flat = torch.randn(batch, sum(sheaf.node_dims), dtype=dtype, generator=generator)
     return sheaf.unflatten(flat)
+
+
+def _edge_cochain(sheaf: CellularSheaf, flat: Tensor) -> Tensor:
+    """A flat 1-cochain ``[..., sum d_e]`` in the public layout (``[..., E, d_e]`` for uniform stalks)."""
+    return flat.unflatten(-1, (sheaf.num_edges, sheaf.edge_dims[0])) if sheaf.layout.uniform and sheaf.num_edges else flat
+
+
+def _edge_flat(sheaf: CellularSheaf, y: Tensor) -> Tensor:
+    return y.flatten(-2) if sheaf.layout.uniform and sheaf.num_edges else y
+
+
+def dense_normalized_laplacian(sheaf: CellularSheaf, rtol: float = 1e-6) -> Tensor:
+    r"""The reference :math:`D^{-1/2} L D^{-1/2}` (pseudo-inverse root of each diagonal block), dense."""
+    delta = dense_coboundary(sheaf)
+    laplacian = delta.T @ delta
+    root = torch.zeros_like(laplacian)
+    start = 0
+    for d in sheaf.node_dims:
+        block = laplacian[start : start + d, start : start + d]
+        values, vectors = torch.linalg.eigh(block)
+        cutoff = rtol * max(values.abs().max().item(), 1e-30)
+        inv = torch.where(values > cutoff, values.clamp_min(1e-30).rsqrt(), torch.zeros_like(values))
+        root[start : start + d, start : start + d] = vectors @ torch.diag(inv) @ vectors.T
+        start += d
+    return root @ laplacian @ root
+
+
+#: operator name -> (input cells, output cells): what :func:`check_operator` compares with
+OPERATORS = {
+    "laplacian": ("node", "node"),
+    "normalized_laplacian": ("node", "node"),
+    "coboundary": ("node", "edge"),
+    "coboundary_transpose": ("edge", "node"),
+}
+
+
+def check_operator(fn, sheaf: CellularSheaf, operator: str = "laplacian", x: Tensor | None = None, atol: float = 1e-8) -> None:
+    r"""Check a user's operator function against the dense reference built from ``sheaf``'s maps.
+
+    ``fn`` takes a batched cochain in the sheaf's public layout and returns one:
+
+    - ``"laplacian"``: ``fn(x) = L x`` (0-cochain -> 0-cochain);
+    - ``"normalized_laplacian"``: ``fn(x) = D^{-1/2} L D^{-1/2} x``;
+    - ``"coboundary"``: ``fn(x) = δx`` (0-cochain -> 1-cochain ``[..., E, d_e]``, flat for heterogeneous stalks);
+    - ``"coboundary_transpose"``: ``fn(y) = δᵀy`` (1-cochain -> 0-cochain).
+
+    Checks the output's shape (batch dims kept) and values on ``x`` (default: random cochains
+    with a batch of 3) and that ``fn`` is linear.
+    """
+    if operator not in OPERATORS:
+        raise ValueError(f"check_operator: operator must be one of {sorted(OPERATORS)}, got {operator!r}")
+    delta = dense_coboundary(sheaf)
+    reference = {
+        "laplacian": delta.T @ delta,
+        "normalized_laplacian": dense_normalized_laplacian(sheaf) if delta.numel() else delta.T @ delta,
+        "coboundary": delta,
+        "coboundary_transpose": delta.T,
+    }[operator]
+    public = {"node": sheaf.unflatten, "edge": lambda f: _edge_cochain(sheaf, f)}
+    flatten = {"node": sheaf.flatten, "edge": lambda y: _edge_flat(sheaf, y)}
+    cells_in, cells_out = OPERATORS[operator]
+    generator = torch.Generator().manual_seed(0)
+    flat = torch.randn(3, reference.shape[1], dtype=delta.dtype, generator=generator)
+    if x is not None:
+        flat = flatten[cells_in](x).to(delta.dtype)
+    with torch.no_grad():
+        out = fn(public[cells_in](flat))
+        expected = flat @ reference.T
+        shape = list(public[cells_out](expected).shape)
+        if not isinstance(out, Tensor) or list(out.shape) != shape:
+            got = list(out.shape) if isinstance(out, Tensor) else type(out).__name__
+            raise AssertionError(f"{operator}: fn returned {got}, expected shape {shape}")
+        _close(flatten[cells_out](out).to(delta.dtype), expected, f"{operator}: fn(x) == dense reference", atol)
+        other = torch.randn(flat.shape, dtype=delta.dtype, generator=generator)
+        combined = flatten[cells_out](fn(public[cells_in](2.0 * flat - 3.0 * other))).to(delta.dtype)
+        linear = 2.0 * flatten[cells_out](out).to(delta.dtype) - 3.0 * flatten[cells_out](fn(public[cells_in](other))).to(delta.dtype)
+        _close(combined, linear, f"{operator}: fn is linear", 1e2 * atol)
 
 
 def check_sheaf_laplacian(sheaf: CellularSheaf, x: Tensor | None = None, atol: float = 1e-8) -> None:

@@ -2,9 +2,11 @@
 
 The policy's task fields (agents, edges, observation shapes, action sizes) come from the
 dataset's meta; ``config.method`` and ``config.policy`` (overrides of ``PolicyConfig`` fields,
-on top of the preset ``config.policy_preset``) give the rest. A checkpoint stores
-``policy_config`` (``PolicyConfig.to_dict()``) and the dataset meta, so evaluation rebuilds the
-network and the env without the training command.
+on top of the preset ``config.policy_preset``) give the rest. :func:`resolve_config` writes every
+non-task field of the resulting ``PolicyConfig`` into ``config.policy``, so a run's
+``config.json`` holds the network it trained. A checkpoint stores ``policy_config``
+(``PolicyConfig.to_dict()``) and the dataset meta, so evaluation rebuilds the network and the env
+without the training command.
 """
 
 from __future__ import annotations
@@ -15,10 +17,20 @@ from typing import Any
 
 from sheafpolicy.graph import AgentGraph
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
-from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
+from sheafpolicy.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, require_state
 from sheafpolicy.train.config import TrainConfig
 
-__all__ = ["TASK_FIELDS", "build_policy", "load_policy", "policy_window", "task_fields"]
+__all__ = [
+    "TASK_FIELDS",
+    "build_policy",
+    "check_consensus_step",
+    "load_policy",
+    "missing_ema",
+    "policy_config",
+    "policy_window",
+    "resolve_config",
+    "task_fields",
+]
 
 #: PolicyConfig fields that the dataset and the method fix; ``policy.<field>`` cannot override them.
 TASK_FIELDS = ("method", "agents", "edges", "obs_shapes", "action_dims")
@@ -44,29 +56,74 @@ def task_fields(meta: dict[str, Any]) -> dict[str, Any]:
     )
 
 
-def build_policy(config: TrainConfig, meta: dict[str, Any]) -> LatentToMPolicy:
-    """A fresh policy for ``config.method`` on the dataset described by ``meta``."""
+def policy_config(config: TrainConfig, meta: dict[str, Any]) -> PolicyConfig:
+    """The ``PolicyConfig`` of ``config.method`` on the dataset described by ``meta`` (no network built)."""
     fixed = sorted(set(config.policy) & set(TASK_FIELDS))
     if fixed:
         raise ValueError(f"policy.{fixed[0]} is set by the dataset or --method and cannot be overridden")
-    policy_config = PolicyConfig.from_preset(
-        config.policy_preset, method=config.method, **task_fields(meta), **config.policy
-    )
-    return LatentToMPolicy(policy_config)
+    return PolicyConfig.from_preset(config.policy_preset, method=config.method, **task_fields(meta), **config.policy)
+
+
+def resolve_config(config: TrainConfig, meta: dict[str, Any]) -> TrainConfig:
+    """``config`` with ``policy`` holding every non-task field of its resolved ``PolicyConfig``."""
+    resolved = {k: v for k, v in policy_config(config, meta).to_dict().items() if k not in TASK_FIELDS}
+    return config.replace(policy=resolved)
+
+
+def check_consensus_step(policy: LatentToMPolicy) -> None:
+    r"""Refuse an ``sl_eta`` at which the policy's SL diffusion diverges: it needs
+    :math:`0 < \eta < 2 / \lambda_{\max}(L)` for the sheaf at hand (checked when a run starts,
+    not first at evaluation)."""
+    cfg = policy.cfg
+    if cfg.method != "latenttom_sl" or policy.sheaf is None:
+        return
+    lam = policy.sheaf.lambda_max()
+    if lam > 0 and cfg.sl_eta >= 2.0 / lam:
+        raise ValueError(
+            f"policy.sl_eta={cfg.sl_eta:g} is unstable on this agent graph: SL diffusion converges only for "
+            f"0 < sl_eta < 2/lambda_max = {2.0 / lam:.4g} (lambda_max = {lam:.4g})"
+        )
+
+
+def build_policy(config: TrainConfig, meta: dict[str, Any]) -> LatentToMPolicy:
+    """A fresh policy for ``config.method`` on the dataset described by ``meta``."""
+    policy = LatentToMPolicy(policy_config(config, meta))
+    check_consensus_step(policy)
+    return policy
+
+
+def missing_ema(directory: Path, state: dict[str, Any]) -> CheckpointError:
+    """The error for evaluating the EMA weights of a checkpoint that has none."""
+    trained = state.get("config", {}).get("ema")
+    why = "the run trained with ema=false" if trained is False else "its ema.safetensors is missing"
+    return CheckpointError(f"checkpoint {directory} has no EMA weights ({why}); pass --no-ema (use_ema=False) for its raw weights")
 
 
 def load_policy(path: str | Path, use_ema: bool = True) -> tuple[LatentToMPolicy, dict[str, Any]]:
     """Rebuild the policy of a run directory (newest checkpoint) or checkpoint directory.
 
-    use_ema: load the EMA weights when the checkpoint has them (what evaluation should use).
+    use_ema: load the EMA weights (what evaluation should use); a checkpoint without them is an
+    error naming ``use_ema=False`` (``--no-ema``), never a silent fall-back to the raw weights.
     Returns ``(policy in eval mode, checkpoint state)``.
     """
-    tensors, state = load_checkpoint(latest_checkpoint(path))
-    policy = LatentToMPolicy(PolicyConfig.from_dict(state["policy_config"]))
-    if use_ema and "ema" in tensors:
+    directory = latest_checkpoint(path)
+    tensors, state = load_checkpoint(directory)
+    require_state(directory, state, "policy_config")
+    if use_ema and "ema" not in tensors:
+        raise missing_ema(directory, state)
+    try:
+        policy = LatentToMPolicy(PolicyConfig.from_dict(state["policy_config"]))
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {directory}: its policy_config is not a valid PolicyConfig: {exc}") from None
+    if use_ema:
         prefix = "model."
         weights = {k[len(prefix):]: v for k, v in tensors["ema"].items() if k.startswith(prefix)}
     else:
-        weights = tensors["model"]
-    policy.load_state_dict(weights, strict=True)
+        weights = tensors.get("model")
+        if weights is None:
+            raise CheckpointError(f"checkpoint {directory}: no model.safetensors")
+    try:
+        policy.load_state_dict(weights, strict=True)
+    except RuntimeError as exc:
+        raise CheckpointError(f"checkpoint {directory}: its weights do not fit its policy_config: {str(exc).splitlines()[0]}") from None
     return policy.eval(), state

@@ -8,7 +8,8 @@ Layout of one checkpoint (``RUN_DIR/checkpoints/step_000500/``)::
 
 The files are written into a temporary sibling directory, the manifest is written last, and
 the directory is committed with one ``os.replace``; a crash leaves either the previous
-checkpoint or the new complete one. Loading checks every file's size and SHA-256 against the
+checkpoint or the new complete one. Files and directories get the permissions the umask gives
+(``0o666`` / ``0o777`` masked), as ``open`` and ``mkdir`` would, not ``tempfile``'s private 0600/0700. Loading checks every file's size and SHA-256 against the
 manifest before reading it and never unpickles anything (``safetensors`` + ``json`` only), so
 a truncated or corrupted checkpoint raises :class:`CheckpointError` instead of loading part.
 """
@@ -33,9 +34,13 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "checkpoint_dir",
+    "checkpoint_identity",
+    "current_umask",
     "list_checkpoints",
     "latest_checkpoint",
     "load_checkpoint",
+    "load_state",
+    "require_state",
     "save_checkpoint",
 ]
 
@@ -49,12 +54,26 @@ class CheckpointError(ValueError):
     """A checkpoint is missing, incomplete, truncated or corrupted."""
 
 
+def current_umask() -> int:
+    """The process's umask (read without changing it where ``/proc`` tells it)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to ``path`` via a temporary file in the same directory and ``os.replace``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()
@@ -94,6 +113,7 @@ def save_checkpoint(directory: str | Path, tensors: dict[str, dict[str, torch.Te
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", suffix=".tmp", dir=directory.parent))
     try:
+        tmp.chmod(0o777 & ~current_umask())
         files: dict[str, bytes] = {}
         for group, group_tensors in tensors.items():
             if not re.fullmatch(r"[A-Za-z0-9_]+", group):
@@ -138,35 +158,82 @@ def _read_verified(directory: Path, name: str, entry: dict[str, Any]) -> bytes:
     return data
 
 
+def _read_manifest(directory: Path) -> dict[str, dict[str, Any]]:
+    """The manifest's ``files``, checked: plain file names, each ``{"bytes": int, "sha256": str}``."""
+    try:
+        manifest = json.loads((directory / MANIFEST).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"checkpoint {directory}: unreadable {MANIFEST}: {exc}") from None
+    expected = '{"format": 1, "files": {name: {"bytes": n, "sha256": hex}}}'
+    if not isinstance(manifest, dict) or "format" not in manifest or not isinstance(manifest.get("files"), dict):
+        raise CheckpointError(f"checkpoint {directory}: malformed {MANIFEST}: expected {expected}")
+    if manifest["format"] != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {directory}: format {manifest['format']!r}, this code reads format {FORMAT_VERSION}")
+    files = manifest["files"]
+    for name, entry in files.items():
+        if not isinstance(name, str) or name != Path(name).name or name.startswith("."):
+            raise CheckpointError(f"checkpoint {directory}: {MANIFEST} lists {name!r}, not a file name in the checkpoint")
+        if not (isinstance(entry, dict) and type(entry.get("bytes")) is int and isinstance(entry.get("sha256"), str)):
+            raise CheckpointError(f"checkpoint {directory}: malformed {MANIFEST} entry for {name}: expected {{\"bytes\": n, \"sha256\": hex}}")
+    if STATE not in files:
+        raise CheckpointError(f"checkpoint {directory}: the manifest lists no {STATE}")
+    return files
+
+
 def load_checkpoint(directory: str | Path) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, Any]]:
     """Verify and read a checkpoint; returns ``(tensors by group, state)``."""
     directory = Path(directory)
     if not directory.is_dir():
         raise CheckpointError(f"checkpoint directory not found: {directory}")
-    manifest_path = directory / MANIFEST
-    if not manifest_path.is_file():
+    if not (directory / MANIFEST).is_file():
         raise CheckpointError(f"checkpoint {directory} is incomplete: no {MANIFEST} (it is written last)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-        files = manifest["files"]
-        version = manifest["format"]
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"checkpoint {directory}: unreadable {MANIFEST}: {exc}") from None
-    if version != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {directory}: format {version}, this code reads format {FORMAT_VERSION}")
-    if STATE not in files:
-        raise CheckpointError(f"checkpoint {directory}: the manifest lists no {STATE}")
     tensors: dict[str, dict[str, torch.Tensor]] = {}
     state: dict[str, Any] = {}
-    for name, entry in files.items():
+    for name, entry in _read_manifest(directory).items():
         data = _read_verified(directory, name, entry)
-        if name == STATE:
-            state = json.loads(data.decode("utf-8"))
-        elif name.endswith(".safetensors"):
-            tensors[name.removesuffix(".safetensors")] = load_safetensors_bytes(data)
-        else:
-            raise CheckpointError(f"checkpoint {directory}: unexpected file {name} in the manifest")
+        try:
+            if name == STATE:
+                state = json.loads(data.decode("utf-8"))
+                if not isinstance(state, dict):
+                    raise ValueError("the top level is not a mapping")
+            elif name.endswith(".safetensors"):
+                tensors[name.removesuffix(".safetensors")] = load_safetensors_bytes(data)
+            else:
+                raise CheckpointError(f"checkpoint {directory}: unexpected file {name} in the manifest")
+        except CheckpointError:
+            raise
+        except Exception as exc:  # json / safetensors parse errors of a file whose hash matches
+            raise CheckpointError(f"checkpoint {directory}: cannot parse {name}: {exc}") from None
     return tensors, state
+
+
+def load_state(directory: str | Path) -> dict[str, Any]:
+    """Only ``state.json`` of a checkpoint, verified against the manifest (no tensors read)."""
+    directory = Path(directory)
+    if not (directory / MANIFEST).is_file():
+        raise CheckpointError(f"checkpoint {directory} is incomplete: no {MANIFEST} (it is written last)")
+    data = _read_verified(directory, STATE, _read_manifest(directory)[STATE])
+    try:
+        state = json.loads(data.decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"checkpoint {directory}: cannot parse {STATE}: {exc}") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {directory}: {STATE} is not a mapping")
+    return state
+
+
+def checkpoint_identity(directory: str | Path) -> dict[str, str]:
+    """``{"checkpoint": "step_00000500", "manifest_sha256": hex}``: which weights a result came from
+    (the manifest holds every file's SHA-256, so its own hash names the whole checkpoint)."""
+    directory = Path(directory)
+    return {"checkpoint": directory.name, "manifest_sha256": _sha256((directory / MANIFEST).read_bytes())}
+
+
+def require_state(directory: str | Path, state: dict[str, Any], *keys: str) -> None:
+    """Raise :class:`CheckpointError` unless the checkpoint's state holds every one of ``keys``."""
+    missing = [k for k in keys if k not in state]
+    if missing:
+        raise CheckpointError(f"checkpoint {directory}: state.json lacks {', '.join(missing)} (not written by sheafpolicy train?)")
 
 
 def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,8 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
               on_evaluate: Callable[[int, Any], dict[str, float]] | None = None) -> dict[str, Any]:
     """Load the dataset, build and fit the policy, train; returns a small summary.
 
+    The run's ``config.json`` gets the resolved policy (every ``PolicyConfig`` field in
+    ``policy``), and every checkpoint the dataset's fingerprint, which ``resume`` must match.
     on_evaluate: ``(step, policy) -> {metric: value}``, called every ``config.eval_every`` steps
     (see :class:`~sheafpolicy.train.trainer.Trainer`).
     """
@@ -73,20 +76,33 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
     if not data.exists():
         raise FileNotFoundError(f"dataset not found: {data} (write one with `sheafpolicy collect`)")
     from sheafpolicy.data import SequenceDataset
-    from sheafpolicy.train.build import build_policy, policy_window
+    from sheafpolicy.train.build import build_policy, policy_window, resolve_config
     from sheafpolicy.train.trainer import Trainer, seed_everything
 
     dataset = SequenceDataset(str(data), **policy_window(config))
     meta = dataset.meta()
     if meta.get("task") != config.task:
         raise ValueError(f"the dataset {data} holds task {meta.get('task')!r}, not --task {config.task!r}")
+    config = resolve_config(config, meta)
+    _warn_about_windows(config, dataset)
     seed_everything(config.seed)
     policy = build_policy(config, meta)
     policy.fit_normalizer(dataset.normalizer_data())
-    extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": _jsonable(meta)}
+    extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": _jsonable(meta),
+             "dataset_fingerprint": dataset.buffer.fingerprint()}
     started = time.perf_counter()
     losses = Trainer(config, policy, dataset, out, extra_state=extra, on_evaluate=on_evaluate).fit(resume=resume)
     return {"steps_run": len(losses), "final_loss": losses[-1] if losses else None, "seconds": time.perf_counter() - started}
+
+
+def _warn_about_windows(config: TrainConfig, dataset: Any) -> None:
+    """Warn when every training window is padded: ``policy.horizon`` longer than every episode."""
+    ends = dataset.buffer.episode_ends
+    longest = int(max(b - a for a, b in zip([0, *ends[:-1]], ends)))
+    horizon = int(config.policy["horizon"])
+    if horizon > longest:
+        warnings.warn(f"policy.horizon={horizon} is longer than every episode of {config.data} (the longest has "
+                      f"{longest} steps): every training window is padded", stacklevel=3)
 
 
 def _jsonable(value: Any) -> Any:

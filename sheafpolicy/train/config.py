@@ -1,7 +1,9 @@
 """Run configuration: a dataclass loaded from YAML / TOML / JSON, overridden by ``key=value``.
 
 Every value is checked against the dataclass field's type: an unknown key or a value of the
-wrong type raises ``ValueError`` / ``TypeError`` naming the key. Strings from the command line
+wrong type raises ``ValueError`` / ``TypeError`` naming the key. YAML is read by
+:func:`load_yaml`: a duplicate key is an error (not "the last one wins"), and ``1e-4`` is a float
+as in YAML 1.2 (PyYAML's YAML 1.1 would read it as a string). Strings from the command line
 are parsed for the target type (``steps=200`` -> ``int``, ``betas=0.9,0.999`` -> tuple,
 ``grad_clip=none`` -> ``None``); values from files must already have the right type (an
 ``int`` is accepted where a ``float`` is expected, nothing else is converted).
@@ -15,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import tomllib
 import types
 import typing
@@ -29,10 +32,49 @@ __all__ = [
     "TrainConfig",
     "check_mapping",
     "load_config",
+    "load_yaml",
     "parse_overrides",
+    "read_config_file",
     "save_config",
 ]
 
+
+class _StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses duplicate keys and reads YAML 1.2 floats (``1e-4``, ``2E+3``)."""
+
+
+def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    loader.flatten_mapping(node)  # resolve ``<<`` merge keys first; an explicit key may override them
+    seen: dict[Any, Any] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=True)
+        if key in seen:
+            line = key_node.start_mark.line + 1
+            raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} appears twice (again on line {line})")
+        seen[key] = True
+    return loader.construct_mapping(node, deep=deep)
+
+
+_StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+# YAML 1.1 needs a dot in a float; 1.2 (and every user) also writes 1e-4 and 2E+3
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def load_yaml(text: str) -> Any:
+    """Parse YAML text: safe types only, duplicate keys refused, ``1e-4`` read as a float."""
+    return yaml.load(text, Loader=_StrictLoader)
+
+
+def _refuse_duplicate_json_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    keys = [k for k, _ in pairs]
+    repeated = sorted({k for k in keys if keys.count(k) > 1})
+    if repeated:
+        raise ValueError(f"the key {repeated[0]!r} appears twice")
+    return dict(pairs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,14 +122,18 @@ class TrainConfig:
         for name in ("warmup_steps", "num_workers", "seed", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config: {name} must be >= 0, got {getattr(self, name)}")
+        # every float finite and in range (a NaN fails every comparison, so each test is written to pass only in range)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"config: lr must be a positive finite number, got {self.lr}")
         if not all(0.0 <= b < 1.0 for b in self.betas):
             raise ValueError(f"config: betas must lie in [0, 1), got {self.betas}")
-        if self.weight_decay < 0:
-            raise ValueError(f"config: weight_decay must be >= 0, got {self.weight_decay}")
-        if self.grad_clip is not None and not self.grad_clip > 0:
-            raise ValueError(f"config: grad_clip must be > 0 or none, got {self.grad_clip}")
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
+            raise ValueError(f"config: weight_decay must be a finite number >= 0, got {self.weight_decay}")
+        if self.grad_clip is not None and not (self.grad_clip > 0 and math.isfinite(self.grad_clip)):
+            raise ValueError(f"config: grad_clip must be a positive finite number or none, got {self.grad_clip}")
+        if not (self.ema_power > 0 and math.isfinite(self.ema_power)):
+            raise ValueError(f"config: ema_power must be a positive finite number (turn averaging off with ema=false), "
+                             f"got {self.ema_power}")
         if not 0.0 < self.ema_max_decay < 1.0:
             raise ValueError(f"config: ema_max_decay must lie in (0, 1), got {self.ema_max_decay}")
 
@@ -147,13 +193,13 @@ def _parse_text(text: str, tp: Any, key: str) -> Any:
         except ValueError:
             raise TypeError(f"{key}: expected a float, got {text!r}") from None
     if tp is str or tp is Any:
-        return text if tp is str else yaml.safe_load(text)
+        return text if tp is str else load_yaml(text)
     if origin is Literal:
         return text
     if origin in (tuple, list):
         stripped = text.strip()
         if stripped.startswith("["):
-            items = yaml.safe_load(stripped)
+            items = load_yaml(stripped)
             return _check_value(items, tp, key)
         parts = [p.strip() for p in stripped.split(",") if p.strip()]
         inner = args[0] if args else Any
@@ -164,7 +210,7 @@ def _parse_text(text: str, tp: Any, key: str) -> Any:
         return origin(_parse_text(p, inner, key) for p in parts)
     if origin is dict or tp is dict:
         try:
-            value = yaml.safe_load(text)
+            value = load_yaml(text)
         except yaml.YAMLError:
             value = None
         if not isinstance(value, dict):
@@ -262,23 +308,20 @@ def check_mapping(cls: type, mapping: dict[str, Any], *, where: str = "config", 
 # --------------------------------------------------------------------------- files and overrides
 
 
-def _read_file(path: str | Path) -> dict[str, Any]:
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The top-level mapping of a YAML / TOML / JSON config file (not yet checked)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"config file not found: {path}")
     suffix = path.suffix.lower()
-    text = path.read_text()
+    parsers = {".yaml": load_yaml, ".yml": load_yaml, ".toml": tomllib.loads,
+               ".json": lambda text: json.loads(text, object_pairs_hook=_refuse_duplicate_json_keys)}
+    if suffix not in parsers:
+        raise ValueError(f"config file {path}: unknown format {suffix!r} (use .yaml, .yml, .toml or .json)")
     try:
-        if suffix in (".yaml", ".yml"):
-            data = yaml.safe_load(text)
-        elif suffix == ".toml":
-            data = tomllib.loads(text)
-        elif suffix == ".json":
-            data = json.loads(text)
-        else:
-            raise ValueError(f"config file {path}: unknown format {suffix!r} (use .yaml, .yml, .toml or .json)")
-    except (yaml.YAMLError, tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"config file {path}: cannot parse: {exc}") from None
+        data = parsers[suffix](path.read_text())
+    except (yaml.YAMLError, ValueError) as exc:  # TOMLDecodeError and JSONDecodeError are ValueErrors
+        raise ValueError(f"config file {path}: cannot parse: {' '.join(str(exc).split())}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -328,10 +371,12 @@ def load_config(
     policy_config_cls = policy_config_cls or PolicyConfig
     data = dict(base or {})
     if path is not None:
-        data = _merge(data, _read_file(path))
+        data = _merge(data, read_config_file(path))
     data = check_mapping(TrainConfig, data, where="config")
     text = parse_overrides(overrides or [])
     policy_text = text.pop("policy", {})
+    if not isinstance(policy_text, dict):
+        raise ValueError(f"override policy={policy_text}: policy is a section; set its fields as policy.<field>=value")
     data = _merge(data, check_mapping(TrainConfig, text, where="override", from_text=True))
     policy = check_mapping(policy_config_cls, dict(data.get("policy", {})), where="config.policy")
     policy.update(check_mapping(policy_config_cls, policy_text, where="override policy", from_text=True))
