@@ -151,3 +151,136 @@ def test_sheaf_learner_maps_are_differentiable_in_features(kind):
     assert features.grad.abs().sum() > 0 and learner.phi[0].weight.grad.abs().sum() > 0
     if kind == "orthogonal":
         assert torch.allclose(f_u @ f_u.transpose(-1, -2), torch.eye(2).expand(4, 2, 2), atol=1e-5)
+
+
+# ---------------------------------------------------------------- finite gradients of the normalised Laplacian
+
+
+def _identity_maps(graph, d, dtype=torch.float64):
+    eye = torch.eye(d, dtype=dtype).expand(graph.num_edges, d, d)
+    return eye.clone().requires_grad_(), eye.clone().requires_grad_()  # degree blocks deg * I: repeated eigenvalues
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+def test_sheaf_diffusion_conv_gradcheck_with_identity_initialised_maps(normalize):
+    torch.manual_seed(0)
+    graph = AgentGraph.ring(4)
+    conv = SheafDiffusionConv(2, 2, normalize=normalize).double()
+    x = torch.randn(4, 2, 2, dtype=torch.float64, requires_grad=True)
+    f_u, f_v = _identity_maps(graph, 2)
+    assert torch.autograd.gradcheck(lambda x, f_u, f_v: conv(x, CellularSheaf.from_maps(graph, f_u, f_v)), (x, f_u, f_v))
+
+
+@pytest.mark.parametrize("normalized", [True, False])
+def test_laplacian_matrix_gradcheck_with_identity_initialised_maps(normalized):
+    graph = AgentGraph.chain(3)
+    f_u, f_v = _identity_maps(graph, 2)
+    assert torch.autograd.gradcheck(
+        lambda f_u, f_v: CellularSheaf.from_maps(graph, f_u, f_v).laplacian_matrix(normalized).to_dense(), (f_u, f_v)
+    )
+
+
+@pytest.mark.parametrize("normalize", [True, False])
+@pytest.mark.parametrize("source", ["diagonal", "orthogonal", "general", "learner_orthogonal", "learner_general"])
+def test_learnable_maps_get_finite_gradients_through_every_layer(source, normalize):
+    torch.manual_seed(0)
+    graph = AgentGraph.ring(4)
+    conv = SheafDiffusionConv(2, 3, normalize=normalize)
+
+    def loss_and_params(dtype):
+        torch.manual_seed(0)
+        if source.startswith("learner"):  # square orthogonal maps: every degree block is deg * I
+            learner = SheafLearner(5, 3, kind=source.split("_")[1]).to(dtype)
+            sheaf, params = learner(torch.randn(4, 5).to(dtype), graph), list(learner.parameters())
+        else:  # identity-initialised learnable maps
+            sheaf = CellularSheaf(graph, 3, maps=source).to(dtype)
+            params = list(sheaf.parameters())
+        x = torch.randn(4, 3, 2).to(dtype)
+        layer = conv.to(dtype)
+        loss = layer(x, sheaf).square().sum() + sheaf.energy(x.permute(2, 0, 1)).sum()
+        loss = loss + sheaf.laplacian_matrix(normalized=True).to_dense().square().sum() + sheaf.diffuse(x[..., 0], 2).sum()
+        return torch.autograd.grad(loss, params)
+
+    single, double = loss_and_params(torch.float32), loss_and_params(torch.float64)
+    for g32, g64 in zip(single, double):
+        assert torch.isfinite(g32).all()
+        assert torch.allclose(g32.double(), g64, rtol=1e-3, atol=1e-3)  # and right, not merely finite
+
+
+# ---------------------------------------------------------------- PyG users' expectations
+
+
+def test_float32_learnable_maps_with_float64_cochains_follow_torch_promotion():
+    sheaf = CellularSheaf(AgentGraph.ring(4), 3, maps="general", init="random")  # float32 parameters
+    x = torch.randn(2, 4, 3, dtype=torch.float64)
+    reference = sheaf.double().laplacian(x)
+    sheaf = sheaf.float()
+    for out in (sheaf.laplacian(x), sheaf.coboundary_transpose(sheaf.coboundary(x)), sheaf.diffuse(x, 1, eta=0.01)):
+        assert out.dtype == torch.float64
+    assert torch.allclose(sheaf.laplacian(x), reference, atol=1e-5)
+    assert sheaf.energy(x).dtype == torch.float64
+
+
+def test_sheaf_learner_takes_an_edge_index_like_every_pyg_module():
+    torch.manual_seed(0)
+    learner = SheafLearner(5, 3, kind="general")
+    x = torch.randn(4, 5)
+    graph = AgentGraph.ring(4)
+    with_loops = torch.cat([graph.edge_index, torch.arange(4).repeat(2, 1)], dim=1)  # after add_self_loops
+    by_index, by_graph = learner(x, with_loops), learner(x, graph)
+    assert by_index.graph == graph
+    assert all(torch.equal(a, b) for a, b in zip(by_index.restriction_maps(), by_graph.restriction_maps()))
+
+
+def test_from_data_can_drop_self_loops():
+    from torch_geometric.data import Data
+    from torch_geometric.utils import add_self_loops
+
+    edge_index, _ = add_self_loops(AgentGraph.chain(3).edge_index, num_nodes=3)
+    data = Data(edge_index=edge_index, num_nodes=3)
+    with pytest.raises(ValueError, match="drop_self_loops"):
+        CellularSheaf.from_data(data, 2)
+    assert CellularSheaf.from_data(data, 2, drop_self_loops=True).graph == AgentGraph.chain(3)
+
+
+def test_energy_per_graph_of_a_batch():
+    from torch_geometric.data import Batch, Data
+
+    graphs = [AgentGraph.chain(2), AgentGraph.ring(3), AgentGraph(torch.zeros(2, 0, dtype=torch.long), num_nodes=1)]
+    batch = Batch.from_data_list([Data(edge_index=g.edge_index, num_nodes=g.num_nodes) for g in graphs])
+    sheaf = CellularSheaf.from_data(batch, 2)
+    x = torch.randn(5, batch.num_nodes, 2)
+    per_graph = sheaf.energy(x, batch=batch.batch)
+    assert per_graph.shape == (5, 3)
+    starts = [0, 2, 5]
+    for i, g in enumerate(graphs):
+        alone = CellularSheaf(g, 2).energy(x[:, starts[i] : starts[i] + g.num_nodes])
+        assert torch.allclose(per_graph[:, i], alone)
+    assert torch.allclose(per_graph.sum(-1), sheaf.energy(x))
+    assert sheaf.energy(x, batch=batch.batch, num_graphs=4).shape == (5, 4)
+    with pytest.raises(ValueError, match="one graph id per node"):
+        sheaf.energy(x, batch=batch.batch[:-1])
+
+
+def test_cohomology_tolerance_finds_the_sections_of_a_nearly_consistent_sheaf():
+    torch.manual_seed(0)
+    graph = AgentGraph.ring(4)
+    f = torch.eye(2, dtype=torch.float64).expand(4, 2, 2)
+    noise = 1e-6 * torch.randn(2, 4, 2, 2, dtype=torch.float64)
+    sheaf = CellularSheaf.from_maps(graph, f + noise[0], f + noise[1])  # learned maps, consistent up to 1e-6
+    assert sheaf.cohomology() == (0, 0)  # the default tolerance is float rounding: no exact section
+    assert sheaf.cohomology(tol=1e-4) == (2, 2)
+    assert sheaf.global_sections(tol=1e-4).shape == (8, 2)
+    x = torch.randn(8, dtype=torch.float64).reshape(4, 2)
+    assert sheaf.energy(sheaf.project(x, tol=1e-4)) < 1e-10
+    with pytest.raises(ValueError, match="tol"):
+        sheaf.cohomology(tol=-1.0)
+
+
+def test_edge_dim_is_honoured_without_edges():
+    empty = AgentGraph(torch.zeros(2, 0, dtype=torch.long), num_nodes=3)
+    f_u, _ = CellularSheaf(empty, 4, 2, maps="general").restriction_maps()
+    assert f_u.shape == (0, 2, 4)  # as with edges: [E, d_e, d]
+    assert CellularSheaf(AgentGraph.chain(3), 4, 2, maps="general").restriction_maps()[0].shape == (2, 2, 4)
+    with pytest.raises(ValueError, match="identity maps need"):
+        CellularSheaf(empty, 4, 2)  # as with edges

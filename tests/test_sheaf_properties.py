@@ -1,5 +1,8 @@
 """Property tests of the sheaf operators, built on sheafpolicy.testing (the users' toolkit)."""
 
+from pathlib import Path
+
+import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
@@ -10,6 +13,7 @@ from sheafpolicy.testing import (
     agent_graphs,
     check_cohomology,
     check_diffusion,
+    check_operator,
     check_permutation_equivariance,
     check_sheaf_laplacian,
     cochains,
@@ -115,3 +119,67 @@ def test_dense_reference_is_built_from_the_maps():
     sheaf = CellularSheaf(AgentGraph.chain(2), 2, maps="general", init="random").double()
     f_u, f_v = sheaf.restriction_maps()
     assert torch.allclose(dense_coboundary(sheaf), torch.cat([-f_u[0], f_v[0]], dim=1))
+
+
+# ---------------------------------------------------------------- sheafpolicy.testing for users
+
+
+@given(sheaves(max_nodes=5))
+def test_check_operator_accepts_the_sheafs_own_operators(sheaf):
+    check_operator(sheaf.laplacian, sheaf)
+    check_operator(sheaf.coboundary, sheaf, "coboundary")
+    check_operator(sheaf.coboundary_transpose, sheaf, "coboundary_transpose")
+    dense = sheaf.laplacian_matrix(normalized=True).to_dense()
+    check_operator(lambda x: sheaf.unflatten(sheaf.flatten(x) @ dense.T), sheaf, "normalized_laplacian")
+
+
+def test_check_operator_catches_a_wrong_or_nonlinear_operator():
+    sheaf = CellularSheaf(AgentGraph.ring(4), 2, maps="general", init="random").double()
+    with pytest.raises(AssertionError, match="dense reference"):
+        check_operator(lambda x: sheaf.laplacian(x) + 1e-3 * x, sheaf)
+    with pytest.raises(AssertionError, match="expected shape"):
+        check_operator(lambda x: sheaf.laplacian(x)[..., :1], sheaf)
+    with pytest.raises(AssertionError, match="coboundary"):
+        check_operator(sheaf.laplacian, sheaf, "coboundary")
+    with pytest.raises(ValueError, match="operator must be one of"):
+        check_operator(sheaf.laplacian, sheaf, "hodge")
+
+
+def test_check_diffusion_catches_a_broken_laplacian_override():
+    class Broken(CellularSheaf):
+        def laplacian(self, x):
+            return 0.5 * super().laplacian(x)  # half the operator: diffusion converges too slowly
+
+    graph = AgentGraph.ring(5)
+    check_diffusion(CellularSheaf(graph, 2, maps="orthogonal", init="random").double())
+    broken = Broken(graph, 2, maps="orthogonal", init="random").double()
+    with pytest.raises(AssertionError, match="diffuse"):
+        check_diffusion(broken)
+
+
+def test_strategies_are_listed_in_dir_and_permute_sheaf_is_documented():
+    import sheafpolicy.testing as testing
+
+    assert {"agent_graphs", "sheaves", "cochains", "stalk_dims", "check_operator", "permute_sheaf"} <= set(dir(testing))
+    docs = (Path(__file__).parents[1] / "docs" / "sheaves.md").read_text()
+    assert "permute_sheaf(sheaf, perm)" in docs and "check_operator(fn, sheaf" in docs
+
+
+def test_the_docs_example_runs_as_copied_under_hypothesis_defaults(tmp_path):
+    """The example of docs/sheaves.md in a fresh process, without this suite's settings profile and
+    with a 1 ms deadline, so that a missing ``deadline=None`` fails for certain."""
+    import re
+    import subprocess
+    import sys
+
+    docs = (Path(__file__).parents[1] / "docs" / "sheaves.md").read_text()
+    section = docs[docs.index("## Property testing your own sheaves"):]
+    example = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    script = tmp_path / "example.py"
+    script.write_text(
+        "from hypothesis import settings\n"
+        "settings.register_profile('strict', deadline=1, max_examples=3, derandomize=True)\n"
+        "settings.load_profile('strict')\n" + example + "\ntest_my_sheaves()\nprint('ok')\n"
+    )
+    result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]

@@ -47,11 +47,11 @@ def _random_cochain(sheaf: CellularSheaf, batch: int, dtype, generator=None) -> 
 
 def _edge_cochain(sheaf: CellularSheaf, flat: Tensor) -> Tensor:
     """A flat 1-cochain ``[..., sum d_e]`` in the public layout (``[..., E, d_e]`` for uniform stalks)."""
-    return flat.unflatten(-1, (sheaf.num_edges, sheaf.edge_dims[0])) if sheaf.layout.uniform and sheaf.num_edges else flat
+    return flat.unflatten(-1, (sheaf.num_edges, sheaf.layout.max_edge_dim)) if sheaf.layout.uniform else flat
 
 
 def _edge_flat(sheaf: CellularSheaf, y: Tensor) -> Tensor:
-    return y.flatten(-2) if sheaf.layout.uniform and sheaf.num_edges else y
+    return y.flatten(-2) if sheaf.layout.uniform else y
 
 
 def dense_normalized_laplacian(sheaf: CellularSheaf, rtol: float = 1e-6) -> Tensor:

@@ -2,9 +2,10 @@
 
 Example::
 
-    from hypothesis import given
+    from hypothesis import given, settings
     from sheafpolicy.testing import sheaves, check_sheaf_laplacian
 
+    @settings(deadline=None)  # the checks' dense eigensolves outlast hypothesis's 200 ms default
     @given(sheaves(max_nodes=6, map_kinds=("orthogonal",)))
     def test_my_maps(sheaf):
         check_sheaf_laplacian(sheaf)
