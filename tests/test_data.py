@@ -1,5 +1,7 @@
 """Replay buffer, sequence sampler and ``collect`` (fast)."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -141,3 +143,92 @@ def test_collect_with_workers_matches_one_process(tmp_path):
     np.testing.assert_array_equal(one.episode_ends, two.episode_ends)
     for key in one.keys:
         np.testing.assert_array_equal(one.array(key), two.array(key))
+
+
+# ---------------------------------------------------------------- nothing lost, nothing duplicated
+
+
+SHORT = {"max_steps": 12}  # pusht2 episodes of 12 steps: every attempt stored with keep_failures
+
+
+def test_a_kill_between_append_and_bookkeeping_does_not_duplicate_an_episode(tmp_path, monkeypatch):
+    reference = collect("pusht2", 3, tmp_path / "ref.zarr", progress=False, keep_failures=True, options=SHORT)
+    calls, update = [], ReplayBuffer.update_attrs
+
+    def killed_on_the_second_bookkeeping(self, **attrs):
+        calls.append(1)
+        if len(calls) == 2:  # episode 1 is appended, its seed not yet recorded
+            raise KeyboardInterrupt
+        update(self, **attrs)
+
+    monkeypatch.setattr(ReplayBuffer, "update_attrs", killed_on_the_second_bookkeeping)
+    with pytest.raises(KeyboardInterrupt):
+        collect("pusht2", 3, tmp_path / "s.zarr", progress=False, keep_failures=True, options=SHORT)
+    monkeypatch.setattr(ReplayBuffer, "update_attrs", update)
+    assert ReplayBuffer.open(tmp_path / "s.zarr").n_episodes == 2 and len(ReplayBuffer.open(tmp_path / "s.zarr").attrs["episode_seeds"]) == 1
+    with pytest.warns(UserWarning, match="appended without their bookkeeping"):
+        buf = collect("pusht2", 3, tmp_path / "s.zarr", resume=True, progress=False)
+    assert buf.attrs["episode_seeds"] == [0, 1, 2] and buf.n_episodes == 3
+    assert buf.attrs["expert"] == reference.attrs["expert"]
+    np.testing.assert_array_equal(buf.episode_ends, reference.episode_ends)
+    for key in buf.keys:
+        np.testing.assert_array_equal(buf.array(key), reference.array(key))
+
+
+def test_resume_refuses_another_seed_or_keep_failures(tmp_path, capsys):
+    out = tmp_path / "s.zarr"
+    collect("pusht2", 1, out, seed=5, progress=False, keep_failures=True, options=SHORT)
+    with pytest.raises(ValueError, match="collected with --seed 5, not 0"):
+        collect("pusht2", 2, out, seed=0, resume=True, progress=False)
+    with pytest.raises(ValueError, match="collected with --keep-failures"):
+        collect("pusht2", 2, out, resume=True, keep_failures=False, progress=False)
+    assert main(["--task", "pusht2", "--episodes", "2", "--out", str(out), "--resume", "--seed", "3", "--quiet"]) == 2
+    assert "--seed 5, not 3" in capsys.readouterr().err
+    buf = collect("pusht2", 2, out, resume=True, progress=False)  # the store's own seed and setting
+    assert buf.attrs["episode_seeds"] == [5, 6]
+
+
+def test_a_store_being_written_is_locked(tmp_path, capsys):
+    from sheafpolicy.data.lock import LockedError, exclusive_lock, store_lock_file
+
+    out = tmp_path / "s.zarr"
+    with exclusive_lock(store_lock_file(out), "another collect"):
+        with pytest.raises(LockedError, match="in use by another process"):
+            collect("pusht2", 1, out, progress=False, options=SHORT)
+        assert main(["--task", "pusht2", "--episodes", "1", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "in use by another process" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_unwritable_output_is_one_line_rc_2(capsys):
+    unwritable = Path("/sys/sheafpolicy-test/s.zarr")  # not even root may create files in sysfs
+    if not Path("/sys/kernel").is_dir():
+        pytest.skip("no sysfs here")
+    assert main(["--task", "pusht2", "--episodes", "1", "--out", str(unwritable), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("sheafpolicy collect: error: Operation not permitted: /sys/sheafpolicy-test") and err.count("\n") == 1
+
+
+def test_a_chunk_with_flipped_bytes_is_a_clear_error(store):
+    chunk = next(p for p in (store / "data" / "con" / "state" / "c").rglob("*") if p.is_file())
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    buf = ReplayBuffer.open(store)  # the structure is intact
+    with pytest.raises(ValueError, match=r"data/con/state is corrupted .*checksum"):
+        ReplayBuffer.open(store, verify=True)
+    with pytest.raises(ValueError, match="data/con/state is corrupted"):
+        buf.episode(0)
+    with pytest.raises(ValueError, match="data/con/state is corrupted"):
+        SequenceDataset(store, horizon=4, n_obs_steps=2, n_action_steps=2)
+
+
+def test_the_fingerprint_changes_with_the_episodes(store):
+    buf = ReplayBuffer.open(store, mode="a")
+    first = buf.fingerprint()
+    assert ReplayBuffer.open(store).fingerprint() == first and first["episodes"] == 2
+    buf.append_episode(_episode(2, 7))
+    assert buf.fingerprint()["episodes"] == 3 and buf.fingerprint()["episode_ends_sha256"] != first["episode_ends_sha256"]
+    buf.update_attrs(task="other")
+    assert buf.fingerprint()["attrs_sha256"] != first["attrs_sha256"]

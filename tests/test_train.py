@@ -344,3 +344,213 @@ def test_built_policy_round_trips_through_a_checkpoint(tmp_path):
             assert torch.equal(got[a], expected[a])
     with pytest.raises(ValueError, match="policy.agents is set by the dataset"):
         build_policy(config.replace(policy={"agents": ["x"]}), dataset.meta())
+
+
+# ---------------------------------------------------------------- nothing lost: one writer per run directory
+
+
+def test_a_second_training_into_a_locked_run_directory_is_refused_at_once(tmp_path):
+    from sheafpolicy.data.lock import RUN_LOCK, LockedError, exclusive_lock
+
+    train(tmp_path / "run", tiny_config(steps=3))
+    before = (tmp_path / "run" / "metrics.csv").read_text()
+    with exclusive_lock(tmp_path / "run" / RUN_LOCK, "the first run"):  # as a running `sheafpolicy train` holds it
+        with pytest.raises(LockedError, match="in use by another process"):
+            train(tmp_path / "run", tiny_config(steps=3, lr=3e-4, seed=5), resume=True)
+    assert (tmp_path / "run" / "metrics.csv").read_text() == before
+
+
+def test_a_fresh_run_refuses_a_directory_holding_a_run_without_checkpoints(tmp_path):
+    import shutil
+
+    train(tmp_path, tiny_config(steps=3, checkpoint_every=10))
+    shutil.rmtree(tmp_path / "checkpoints")  # as if killed before its first checkpoint
+    metrics = (tmp_path / "metrics.csv").read_text()
+    with pytest.raises(FileExistsError, match=r"already holds a run \(config.json, metrics.csv"):
+        train(tmp_path, tiny_config(steps=3, lr=3e-4, seed=5))
+    assert (tmp_path / "metrics.csv").read_text() == metrics  # nothing deleted
+    with pytest.raises(ValueError, match="lr"):  # --resume of another config
+        train(tmp_path, tiny_config(steps=3, lr=3e-4), resume=True)
+    assert train(tmp_path, tiny_config(steps=3, checkpoint_every=10), resume=True) == train(tmp_path / "b", tiny_config(steps=3))
+
+
+def test_sigterm_writes_a_checkpoint_and_the_run_resumes_bit_identically(tmp_path):
+    import os
+    import signal
+
+    from sheafpolicy.train.trainer import TrainingInterrupted
+
+    config = tiny_config(checkpoint_every=100)  # the only checkpoints: the end and the interruption
+    full = train(tmp_path / "full", config)
+    torch.manual_seed(123)
+    policy, calls = tiny_policy(), []
+    compute_loss = policy.compute_loss
+
+    def signalled_at_step_3(batch):
+        calls.append(1)
+        if len(calls) == 3:
+            os.kill(os.getpid(), signal.SIGTERM)  # arrives mid-step: the step finishes first
+        return compute_loss(batch)
+
+    policy.compute_loss = signalled_at_step_3
+    with pytest.raises(TrainingInterrupted, match="SIGTERM at step 3") as caught:
+        Trainer(config, policy, SyntheticSequences(), tmp_path / "split").fit()
+    assert caught.value.checkpoint.name == "step_00000003" and caught.value.signum == signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
+    with pytest.raises(FileExistsError):
+        train(tmp_path / "split", config)
+    assert train(tmp_path / "split", config, resume=True) == full[3:]
+
+
+def test_a_non_finite_loss_names_the_step_and_term_and_keeps_the_last_good_checkpoint(tmp_path):
+    class NanAtStep4(nn.Module):
+        def __init__(self, policy):
+            super().__init__()
+            self.policy, self.calls = policy, 0
+
+        def compute_loss(self, batch):
+            self.calls += 1
+            out = self.policy.compute_loss(batch)
+            if self.calls == 4:
+                out = {**out, "nc": out["nc"] * float("nan")}
+                out["loss"] = out["loss"] + out["nc"]
+            return out
+
+    torch.manual_seed(123)
+    trainer = Trainer(tiny_config(checkpoint_every=3), NanAtStep4(tiny_policy()), SyntheticSequences(), tmp_path)
+    with pytest.raises(FloatingPointError, match=r"at step 4 \(non-finite terms: nc=nan\).*step_00000003"):
+        trainer.fit()
+    tensors, state = load_checkpoint(latest_checkpoint(tmp_path))
+    assert state["step"] == 3 and all(torch.isfinite(t).all() for g in tensors.values() for t in g.values() if t.is_floating_point())
+
+
+def test_resume_refuses_another_dataset(tmp_path):
+    fingerprint = {"episodes": 4, "steps": 40, "episode_ends_sha256": "a" * 64, "attrs_sha256": "b" * 64}
+    config = tiny_config(steps=4, checkpoint_every=2)
+
+    def run(print_, stop_at=None, resume=False):
+        torch.manual_seed(123)
+        trainer = Trainer(config, tiny_policy(), SyntheticSequences(), tmp_path, extra_state={"dataset_fingerprint": print_})
+        return trainer.fit(resume=resume, stop_at=stop_at)
+
+    run(fingerprint, stop_at=2)
+    with pytest.raises(ValueError, match=r"the dataset differs .*episodes 4 -> 5"):
+        run({**fingerprint, "episodes": 5, "steps": 50}, resume=True)
+    assert len(run(fingerprint, resume=True)) == 2
+
+
+def test_checkpoint_files_follow_the_umask(tmp_path):
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        path = _checkpoint(tmp_path)
+        modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in [path, *path.iterdir()]}
+        os.umask(0o077)
+        private = save_checkpoint(tmp_path / "private", {"model": {"w": torch.zeros(1)}}, {"step": 1})
+    finally:
+        os.umask(old)
+    assert modes == {"ckpt": 0o755, "model.safetensors": 0o644, "state.json": 0o644, "manifest.json": 0o644}
+    assert stat.S_IMODE(private.stat().st_mode) == 0o700 and stat.S_IMODE((private / "state.json").stat().st_mode) == 0o600
+
+
+@pytest.mark.parametrize(
+    "manifest, match",
+    [
+        ({"format": 1, "files": []}, "malformed manifest.json"),
+        ({"format": 1, "files": {"state.json": {"sha256": "x"}}}, "malformed manifest.json entry for state.json"),
+        ({"format": 1, "files": {"../state.json": {"bytes": 1, "sha256": "x"}}}, "not a file name"),
+        ({"files": {}}, "malformed manifest.json"),
+        ([1, 2], "malformed manifest.json"),
+    ],
+)
+def test_malformed_manifests_are_checkpoint_errors(tmp_path, manifest, match):
+    path = _checkpoint(tmp_path)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match=match):
+        load_checkpoint(path)
+
+
+def test_a_checkpoint_without_the_trainers_state_is_a_checkpoint_error(tmp_path):
+    from sheafpolicy.train.build import load_policy
+
+    path = save_checkpoint(tmp_path / "run" / "checkpoints" / "step_00000001", {"model": {"w": torch.zeros(1)}}, {"step": 1})
+    with pytest.raises(CheckpointError, match="lacks policy_config"):
+        load_policy(tmp_path / "run")
+    with pytest.raises(CheckpointError, match="lacks config, optimizer"):
+        Trainer(tiny_config(), tiny_policy(), SyntheticSequences(), tmp_path / "run").load(path)
+
+
+# ---------------------------------------------------------------- strict configs
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        (["ema_power=nan"], "ema_power must be a positive finite number"),
+        (["ema_power=-1"], "ema_power must be a positive finite number"),
+        (["weight_decay=nan"], "weight_decay must be a finite number"),
+        (["grad_clip=inf"], "grad_clip must be a positive finite number"),
+        (["lr=nan"], "lr must be a positive finite number"),
+        (["policy=5"], "policy is a section"),
+    ],
+)
+def test_non_finite_and_out_of_range_train_values_are_refused(overrides, match):
+    with pytest.raises(ValueError, match=match):
+        load_config(None, overrides)
+
+
+@pytest.mark.parametrize(
+    "field, value, match",
+    [
+        ("nc_weight", -1.0, "nc_weight must be a finite number >= 0"),
+        ("entropy_weight", float("nan"), "entropy_weight must be a finite number >= 0"),
+        ("tom_weight", float("inf"), "tom_weight must be a finite number >= 0"),
+        ("sl_eta", float("nan"), "sl_eta must be a positive finite number"),
+        ("ego_dim", -1, "ego_dim must be a positive int"),
+        ("con_dim", {"arm0": 4, "arm1": 0}, r"con_dim\[arm1\] must be a positive int"),
+        ("down_dims", (0, 0, 0), r"down_dims\[0\] must be a positive int"),
+        ("down_dims", (), "down_dims needs at least one level"),
+        ("down_dims", (8, 12), "divisible by n_groups"),
+        ("kernel_size", 4, "kernel_size must be odd"),
+        ("encoder_hidden", (8, -2), r"encoder_hidden\[1\] must be a positive int"),
+        ("crop_fraction", float("nan"), "crop_fraction"),
+    ],
+)
+def test_non_finite_and_out_of_range_policy_values_are_refused(field, value, match):
+    fields = {**tiny_policy().cfg.to_dict(), field: value}
+    with pytest.raises(ValueError, match=match):
+        PolicyConfig(**fields)
+
+
+def test_an_unstable_sl_eta_is_refused_when_the_run_starts():
+    from sheafpolicy.train.build import build_policy
+
+    meta = SyntheticDataset().meta()  # two agents, identity maps: lambda_max = 2, stable for sl_eta < 1
+    config = tiny_config(method="latenttom_sl", policy={**TOY_POLICY, "sl_eta": 1.0})
+    with pytest.raises(ValueError, match=r"sl_eta=1 is unstable .* 2/lambda_max = 1 "):
+        build_policy(config, meta)
+    assert build_policy(config.replace(policy={**TOY_POLICY, "sl_eta": 0.9}), meta).cfg.sl_eta == 0.9
+
+
+def test_yaml_duplicate_keys_are_refused_and_exponents_are_floats(tmp_path):
+    (tmp_path / "dup.yaml").write_text("lr: 0.001\nsteps: 5\nlr: 0.1\n")
+    with pytest.raises(ValueError, match=r"the key 'lr' appears twice \(again on line 3\)"):
+        load_config(tmp_path / "dup.yaml")
+    (tmp_path / "nested.yaml").write_text("policy:\n  horizon: 8\n  horizon: 16\n")
+    with pytest.raises(ValueError, match="'horizon' appears twice"):
+        load_config(tmp_path / "nested.yaml")
+    (tmp_path / "dup.json").write_text('{"lr": 0.001, "lr": 0.1}')
+    with pytest.raises(ValueError, match="'lr' appears twice"):
+        load_config(tmp_path / "dup.json")
+    (tmp_path / "exp.yaml").write_text("lr: 1e-4\nweight_decay: 1E-6\ngrad_clip: 2e+0\nsteps: 10\n")
+    config = load_config(tmp_path / "exp.yaml")
+    assert (config.lr, config.weight_decay, config.grad_clip, config.steps) == (1e-4, 1e-6, 2.0, 10)
+
+
+def test_warmup_longer_than_the_run_and_batches_larger_than_the_data_warn(tmp_path):
+    with pytest.warns(UserWarning, match=r"warmup_steps=500 >= steps=3: the learning rate never reaches"):
+        train(tmp_path / "a", tiny_config(steps=3, warmup_steps=500))
+    with pytest.warns(UserWarning, match="batch_size=30 exceeds the dataset's 24 windows"):
+        train(tmp_path / "b", tiny_config(steps=3, batch_size=30))

@@ -224,7 +224,7 @@ def _collect(task: str, episodes: int, out: Path, workers: int, seed: int | None
                 if buf.n_episodes >= episodes:
                     break
             if stats["attempts"] >= 20 and stats["successes"] == 0 and not keep_failures:
-                raise RuntimeError(f"the {task} expert failed {stats['attempts']} attempts in a row; "
+                raise ValueError(f"the {task} expert failed {stats['attempts']} attempts in a row; "
                                    "check the task options (or pass --keep-failures)")
     finally:
         if pool:
