@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -119,3 +121,95 @@ def test_cli_train_with_periodic_evaluation(dataset, tmp_path, capsys):
 @pytest.mark.parametrize("method", ["cdp", "nddp", "ncddp", "latenttom"])
 def test_cli_every_method(dataset, tmp_path, capsys, method):
     _train_and_eval(dataset, tmp_path / method, method, capsys)
+
+
+# ---------------------------------------------------------------- clear errors and nothing lost (end to end)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["policy.ego_dim=-1"], "ego_dim must be a positive int"),
+        (["policy.down_dims=0,0,0"], r"down_dims[0] must be a positive int"),
+        (["policy.nc_weight=-0.5"], "nc_weight must be a finite number >= 0"),
+        (["ema_power=nan"], "ema_power must be a positive finite number"),
+        (["policy=5"], "policy is a section"),
+    ],
+)
+def test_bad_policy_values_exit_2_with_one_line(dataset, tmp_path, capsys, extra, message):
+    args = ["--task", "pusht2", "--method", "latenttom", "--data", str(dataset), "--out", str(tmp_path / "run")]
+    assert train_cli.main([*args, *TINY, "progress=false", *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_a_non_finite_loss_exits_2_naming_the_step(dataset, tmp_path, capsys, monkeypatch):
+    from sheafpolicy.policy import LatentToMPolicy
+
+    compute_loss = LatentToMPolicy.compute_loss
+
+    def nan_diffusion(self, batch):
+        out = compute_loss(self, batch)
+        return {**out, "diffusion": out["diffusion"] * float("nan"), "loss": out["loss"] * float("nan")}
+
+    monkeypatch.setattr(LatentToMPolicy, "compute_loss", nan_diffusion)
+    args = ["--task", "pusht2", "--method", "nddp", "--data", str(dataset), "--out", str(tmp_path / "run")]
+    assert train_cli.main([*args, *TINY, "progress=false"]) == 2
+    err = capsys.readouterr().err
+    assert "the loss is nan at step 1 (non-finite terms: diffusion=nan)" in err and err.count("\n") == 1
+
+
+def test_an_unwritable_out_exits_2(dataset, capsys):
+    if not Path("/sys/kernel").is_dir():
+        pytest.skip("no sysfs here")
+    args = ["--task", "pusht2", "--method", "nddp", "--data", str(dataset), "--out", "/sys/sheafpolicy-test/run"]
+    assert train_cli.main([*args, *TINY, "progress=false"]) == 2
+    err = capsys.readouterr().err
+    assert "Operation not permitted: /sys/sheafpolicy-test" in err and err.count("\n") == 1
+
+
+def test_config_json_holds_the_resolved_policy_and_resume_needs_the_same_dataset(dataset, tmp_path, capsys):
+    import json
+    import shutil
+
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.policy import PolicyConfig
+
+    data = tmp_path / "data.zarr"
+    shutil.copytree(dataset, data)
+    args = ["--task", "pusht2", "--method", "latenttom", "--data", str(data), "--out", str(tmp_path / "run")]
+    assert train_cli.main([*args, *TINY, "steps=4", "checkpoint_every=2", "progress=false"]) == 0
+    policy = json.loads((tmp_path / "run" / "config.json").read_text())["policy"]
+    assert policy["down_dims"] == [8, 16] and policy["horizon"] == 16 and policy["sl_eta"] == 0.1  # defaults resolved
+    assert set(policy) == {f.name for f in __import__("dataclasses").fields(PolicyConfig)} - {
+        "method", "agents", "edges", "obs_shapes", "action_dims"}
+    shutil.rmtree(tmp_path / "run" / "checkpoints" / "step_00000004")
+    buf = ReplayBuffer.open(data, mode="a")
+    buf.append_episode(buf.episode(0))  # the dataset grew since the run started
+    assert train_cli.main(["--out", str(tmp_path / "run"), "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "the dataset differs from the one the run was trained on (episode_ends_sha256" in err and "episodes 4 -> 5" in err
+    buf.truncate(4)
+    assert train_cli.main(["--out", str(tmp_path / "run"), "--resume"]) == 0
+
+
+def test_a_horizon_longer_than_every_episode_warns(dataset, tmp_path):
+    args = ["--task", "pusht2", "--method", "nddp", "--data", str(dataset), "--out", str(tmp_path / "run")]
+    with pytest.warns(UserWarning, match="policy.horizon=512 is longer than every episode"):
+        assert train_cli.main([*args, *TINY, "steps=1", "warmup_steps=0", "policy.horizon=512", "progress=false"]) == 0
+
+
+def test_warnings_of_a_sub_command_are_one_line(capsys, monkeypatch):
+    import warnings
+
+    from sheafpolicy import cli
+
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
+    with pytest.raises(SystemExit):
+        cli.main(["train", "--help"])
+    capsys.readouterr()
+    warnings.showwarning("warmup_steps=500 >= steps=3:\n the learning rate never reaches lr", UserWarning, "x.py", 1)
+    assert capsys.readouterr().err == "sheafpolicy train: warning: warmup_steps=500 >= steps=3: the learning rate never reaches lr\n"
+    warnings.showwarning("old", DeprecationWarning, "x.py", 1)
+    assert capsys.readouterr().err == "sheafpolicy train: warning (DeprecationWarning): old\n"

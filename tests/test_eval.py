@@ -239,3 +239,60 @@ def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
     assert np.all(gap(after) < gap(before))  # identity maps: the SL rounds shrink the disagreement
     path = plot_consensus_pca(before, after, AGENTS, tmp_path / "pca.png")
     assert path.stat().st_size > 0
+
+
+# ---------------------------------------------------------------- `sheafpolicy eval`: nothing lost or mislabelled
+
+
+def _eval(*args):
+    from sheafpolicy.evaluate import cli as eval_cli
+
+    return eval_cli.main(["--episodes", "1", "--workers", "1", *args])
+
+
+def test_each_setting_gets_its_own_folder_and_summary(toy_run, capsys):
+    import json
+
+    assert _eval("--ckpt", str(toy_run)) == 0
+    assert _eval("--ckpt", str(toy_run), "--no-ema") == 0
+    assert _eval("--ckpt", str(toy_run), "--seed", "7") == 0
+    out = capsys.readouterr().out
+    assert "weights:             ema of step_00000003" in out and "weights:             raw of step_00000003" in out
+    folders = {p.name: json.loads((p / "summary.json").read_text()) for p in (toy_run / "eval").iterdir()}
+    assert set(folders) == {"nominal_1ep", "nominal_1ep_no-ema", "nominal_1ep_seed7"}
+    assert [folders[n]["weights"] for n in sorted(folders)] == ["ema", "raw", "ema"]
+    assert folders["nominal_1ep_seed7"]["seed"] == 7 and folders["nominal_1ep"]["seed"] == 100_000
+    assert folders["nominal_1ep"]["checkpoint"] == "step_00000003" and len(folders["nominal_1ep"]["manifest_sha256"]) == 64
+
+
+def test_out_is_checked_before_any_episode(toy_run, tmp_path, capsys, monkeypatch):
+    import sheafpolicy.evaluate.cli as eval_cli
+
+    monkeypatch.setattr(eval_cli, "evaluate_checkpoint", lambda *a, **k: pytest.fail("an episode ran"))
+    (tmp_path / "file").write_text("x")
+    assert _eval("--ckpt", str(toy_run), "--out", str(tmp_path / "file")) == 2
+    assert "--out" in capsys.readouterr().err and (tmp_path / "file").read_text() == "x"
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "summary.json").write_text('{"faults": "arm0=delay:1", "episodes": 1}')
+    assert _eval("--ckpt", str(toy_run), "--out", str(tmp_path / "taken")) == 2
+    assert "holds an evaluation with other settings (faults 'arm0=delay:1' -> 'none'" in capsys.readouterr().err
+    assert _eval("--ckpt", str(toy_run), "--faults", "arm0=delay:99999999999999999999") == 2
+    assert "K counts control steps and must be <= 1000000000" in capsys.readouterr().err
+
+
+def test_a_checkpoint_without_ema_weights_is_not_evaluated_as_if_it_had_them(tmp_path, capsys):
+    from test_train import train_toy_run
+
+    train_toy_run(tmp_path / "raw", "nddp", ema=False)
+    assert _eval("--ckpt", str(tmp_path / "raw")) == 2
+    err = capsys.readouterr().err
+    assert "has no EMA weights (the run trained with ema=false); pass --no-ema" in err and err.count("\n") == 1
+    assert _eval("--ckpt", str(tmp_path / "raw"), "--no-ema") == 0
+    assert "weights:             raw" in capsys.readouterr().out
+
+
+def test_a_fault_after_the_last_step_warns(toy_run, tmp_path):
+    with pytest.warns(UserWarning, match=r"arm0=freeze:50:5 starts after the last step \(9\)"):
+        assert _eval("--ckpt", str(toy_run), "--faults", "arm0=freeze:50:5", "--out", str(tmp_path / "late")) == 0
+    with pytest.warns(UserWarning, match="arm1=delay:10 is not shorter than the episode"):
+        assert _eval("--ckpt", str(toy_run), "--faults", "arm1=delay:10", "--out", str(tmp_path / "delay")) == 0

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from sheafpolicy.evaluate.reproduce import main as reproduce_main
 
 
-def test_reproduce_is_resumable_per_method_and_seed(tmp_path):
+def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
     out = tmp_path / "rep"
     argv = ["--task", "pusht2", "--out", str(out), "--methods", "nddp", "latenttom_sl", "--seeds", "2",
             "--episodes", "2", "--collect-episodes", "3", "--steps", "2", "--workers", "1", "--env-option", "max_steps=4",
@@ -28,6 +30,39 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path):
     assert checkpoint.stat().st_mtime_ns == stamp  # finished training is not redone
     assert summary.is_file()
     assert json.loads((out / "results.json").read_text())["results"] == first  # seeded: the redone eval agrees
+    capsys.readouterr()
+
+    # cached results are keyed by everything that made them: other settings are refused, not relabelled
+    fewer = [a if a != "2" or argv[i - 1] != "--steps" else "1" for i, a in enumerate(argv)]
+    assert reproduce_main(fewer) == 2
+    assert "holds a run with another config (steps: 2 -> 1)" in capsys.readouterr().err
+    assert checkpoint.stat().st_mtime_ns == stamp
+    record = json.loads(summary.read_text())
+    summary.write_text(json.dumps({**record, "manifest_sha256": "0" * 64}))  # made from other weights
+    assert reproduce_main(argv) == 2
+    assert "holds an evaluation with other settings (manifest_sha256 '0000" in capsys.readouterr().err
+    assert reproduce_main([*argv, "seed=3"]) == 2
+    assert "an override sets seed, which reproduce sets itself: use --seeds" in capsys.readouterr().err
+    (tmp_path / "c.yaml").write_text("steps: 500\n")
+    assert reproduce_main([*argv, "--config", str(tmp_path / "c.yaml")]) == 2
+    assert "--config sets steps, which reproduce sets itself: use --steps" in capsys.readouterr().err
+
+
+def test_reproduce_extends_a_partial_dataset_and_refuses_a_larger_one(tmp_path):
+    from argparse import Namespace
+
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.data.collect import collect
+    from sheafpolicy.evaluate.reproduce import _prepare_dataset
+
+    data = tmp_path / "dataset.zarr"
+    collect("pusht2", 2, data, options={"obs_mode": "state"}, progress=False)
+    args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state")
+    _prepare_dataset(args, data)
+    buf = ReplayBuffer.open(data)
+    assert buf.n_episodes == 3 and buf.attrs["episode_seeds"][:2] == [0, 1]
+    with pytest.raises(ValueError, match="holds 3 demonstrations, more than --collect-episodes 2"):
+        _prepare_dataset(Namespace(**{**vars(args), "collect_episodes": 2}), data)
 
 
 def test_reproduce_rejects_bad_budgets(capsys):

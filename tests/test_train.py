@@ -312,12 +312,12 @@ TOY_POLICY = dict(horizon=HORIZON, n_action_steps=2, ego_dim=4, con_dim=4, encod
                   diffusion_step_embed_dim=8, tom_hidden=(8,), confidence_hidden=8, num_inference_steps=2)
 
 
-def train_toy_run(run_dir: Path, method: str, steps: int = 3) -> Trainer:
+def train_toy_run(run_dir: Path, method: str, steps: int = 3, **changes) -> Trainer:
     """A run directory as `sheafpolicy train` leaves it, trained on synthetic pusht2-shaped data."""
     from sheafpolicy.train.build import build_policy
 
     dataset = SyntheticDataset()
-    config = tiny_config(steps=steps, method=method, policy=TOY_POLICY)
+    config = tiny_config(steps=steps, method=method, policy=TOY_POLICY, **changes)
     policy = build_policy(config, dataset.meta())
     policy.fit_normalizer(dataset.normalizer_data())
     extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": dataset.meta()}
@@ -443,10 +443,14 @@ def test_checkpoint_files_follow_the_umask(tmp_path):
     import os
     import stat
 
+    from sheafpolicy.train.checkpoint import atomic_write_text
+
     old = os.umask(0o022)
     try:
         path = _checkpoint(tmp_path)
         modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in [path, *path.iterdir()]}
+        atomic_write_text(tmp_path / "eval" / "summary.json", "{}")  # config.json, eval outputs, results tables
+        assert stat.S_IMODE((tmp_path / "eval" / "summary.json").stat().st_mode) == 0o644
         os.umask(0o077)
         private = save_checkpoint(tmp_path / "private", {"model": {"w": torch.zeros(1)}}, {"step": 1})
     finally:

@@ -281,10 +281,10 @@ class Trainer:
         config = self.config
         if config.warmup_steps >= config.steps:
             warnings.warn(f"warmup_steps={config.warmup_steps} >= steps={config.steps}: the learning rate never "
-                          f"reaches lr={config.lr:g} (it warms up for the whole run)", stacklevel=3)
+                          f"reaches lr={config.lr:g} (it warms up for the whole run)", stacklevel=4)
         if config.batch_size > len(self.dataset):
             warnings.warn(f"batch_size={config.batch_size} exceeds the dataset's {len(self.dataset)} windows: "
-                          "every batch repeats windows", stacklevel=3)
+                          "every batch repeats windows", stacklevel=4)
 
     def _fit(self, resume: bool, stop_at: int | None) -> list[float]:
         config = self.config
