@@ -374,14 +374,17 @@ def test_a_fresh_run_refuses_a_directory_holding_a_run_without_checkpoints(tmp_p
     assert train(tmp_path, tiny_config(steps=3, checkpoint_every=10), resume=True) == train(tmp_path / "b", tiny_config(steps=3))
 
 
-def test_sigterm_writes_a_checkpoint_and_the_run_resumes_bit_identically(tmp_path):
+@pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
+def test_a_signal_writes_a_checkpoint_and_the_run_resumes_bit_identically(tmp_path, signum):
     import os
     import signal
 
     from sheafpolicy.train.trainer import TrainingInterrupted
 
+    signum = getattr(signal, signum)
+    previous = signal.getsignal(signum)
+
     config = tiny_config(checkpoint_every=100)  # the only checkpoints: the end and the interruption
-    full = train(tmp_path / "full", config)
     torch.manual_seed(123)
     policy, calls = tiny_policy(), []
     compute_loss = policy.compute_loss
@@ -389,17 +392,18 @@ def test_sigterm_writes_a_checkpoint_and_the_run_resumes_bit_identically(tmp_pat
     def signalled_at_step_3(batch):
         calls.append(1)
         if len(calls) == 3:
-            os.kill(os.getpid(), signal.SIGTERM)  # arrives mid-step: the step finishes first
+            os.kill(os.getpid(), signum)  # arrives mid-step: the step finishes first
         return compute_loss(batch)
 
     policy.compute_loss = signalled_at_step_3
-    with pytest.raises(TrainingInterrupted, match="SIGTERM at step 3") as caught:
+    with pytest.raises(TrainingInterrupted, match=f"{signal.Signals(signum).name} at step 3") as caught:
         Trainer(config, policy, SyntheticSequences(), tmp_path / "split").fit()
-    assert caught.value.checkpoint.name == "step_00000003" and caught.value.signum == signal.SIGTERM
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler is gone again
+    assert caught.value.checkpoint.name == "step_00000003" and caught.value.signum == signum
+    assert signal.getsignal(signum) is previous  # the handler is gone again
     with pytest.raises(FileExistsError):
         train(tmp_path / "split", config)
-    assert train(tmp_path / "split", config, resume=True) == full[3:]
+    if signum == signal.SIGTERM:  # (one signal is enough to compare with an uninterrupted run)
+        assert train(tmp_path / "split", config, resume=True) == train(tmp_path / "full", config)[3:]
 
 
 def test_a_non_finite_loss_names_the_step_and_term_and_keeps_the_last_good_checkpoint(tmp_path):
