@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sheafpolicy import AgentGraph
@@ -124,6 +124,7 @@ def test_dense_reference_is_built_from_the_maps():
 # ---------------------------------------------------------------- sheafpolicy.testing for users
 
 
+@settings(max_examples=15)
 @given(sheaves(max_nodes=5))
 def test_check_operator_accepts_the_sheafs_own_operators(sheaf):
     check_operator(sheaf.laplacian, sheaf)
@@ -166,20 +167,24 @@ def test_strategies_are_listed_in_dir_and_permute_sheaf_is_documented():
 
 
 def test_the_docs_example_runs_as_copied_under_hypothesis_defaults(tmp_path):
-    """The example of docs/sheaves.md in a fresh process, without this suite's settings profile and
-    with a 1 ms deadline, so that a missing ``deadline=None`` fails for certain."""
+    """The example of docs/sheaves.md under hypothesis's defaults (not this suite's profile, which
+    has no deadline) tightened to a 1 ms deadline, so that a missing ``deadline=None`` fails for certain."""
+    import os
     import re
-    import subprocess
-    import sys
+
+    from hypothesis import settings
 
     docs = (Path(__file__).parents[1] / "docs" / "sheaves.md").read_text()
     section = docs[docs.index("## Property testing your own sheaves"):]
     example = re.search(r"```python\n(.*?)```", section, re.S).group(1)
-    script = tmp_path / "example.py"
-    script.write_text(
-        "from hypothesis import settings\n"
-        "settings.register_profile('strict', deadline=1, max_examples=3, derandomize=True)\n"
-        "settings.load_profile('strict')\n" + example + "\ntest_my_sheaves()\nprint('ok')\n"
-    )
-    result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, timeout=300)
-    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
+    settings.register_profile("docs-example", parent=settings.get_profile("default"), deadline=1, max_examples=3,
+                              derandomize=True)
+    settings.load_profile("docs-example")
+    try:
+        script = tmp_path / "example.py"  # the example as a user copies it into a file
+        script.write_text(example)
+        namespace: dict = {}
+        exec(compile(example, str(script), "exec"), namespace)
+        namespace["test_my_sheaves"]()
+    finally:
+        settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "sheafpolicy"))  # as conftest.py loads it

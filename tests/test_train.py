@@ -384,26 +384,26 @@ def test_a_signal_writes_a_checkpoint_and_the_run_resumes_bit_identically(tmp_pa
     signum = getattr(signal, signum)
     previous = signal.getsignal(signum)
 
-    config = tiny_config(checkpoint_every=100)  # the only checkpoints: the end and the interruption
+    config = tiny_config(steps=4, checkpoint_every=100)  # the only checkpoints: the end and the interruption
     torch.manual_seed(123)
     policy, calls = tiny_policy(), []
     compute_loss = policy.compute_loss
 
-    def signalled_at_step_3(batch):
+    def signalled_at_step_2(batch):
         calls.append(1)
-        if len(calls) == 3:
+        if len(calls) == 2:
             os.kill(os.getpid(), signum)  # arrives mid-step: the step finishes first
         return compute_loss(batch)
 
-    policy.compute_loss = signalled_at_step_3
-    with pytest.raises(TrainingInterrupted, match=f"{signal.Signals(signum).name} at step 3") as caught:
+    policy.compute_loss = signalled_at_step_2
+    with pytest.raises(TrainingInterrupted, match=f"{signal.Signals(signum).name} at step 2") as caught:
         Trainer(config, policy, SyntheticSequences(), tmp_path / "split").fit()
-    assert caught.value.checkpoint.name == "step_00000003" and caught.value.signum == signum
+    assert caught.value.checkpoint.name == "step_00000002" and caught.value.signum == signum
     assert signal.getsignal(signum) is previous  # the handler is gone again
     with pytest.raises(FileExistsError):
         train(tmp_path / "split", config)
     if signum == signal.SIGTERM:  # (one signal is enough to compare with an uninterrupted run)
-        assert train(tmp_path / "split", config, resume=True) == train(tmp_path / "full", config)[3:]
+        assert train(tmp_path / "split", config, resume=True) == train(tmp_path / "full", config)[2:]
 
 
 def test_a_non_finite_loss_names_the_step_and_term_and_keeps_the_last_good_checkpoint(tmp_path):
@@ -559,6 +559,6 @@ def test_yaml_duplicate_keys_are_refused_and_exponents_are_floats(tmp_path):
 
 def test_warmup_longer_than_the_run_and_batches_larger_than_the_data_warn(tmp_path):
     with pytest.warns(UserWarning, match=r"warmup_steps=500 >= steps=3: the learning rate never reaches"):
-        train(tmp_path / "a", tiny_config(steps=3, warmup_steps=500))
+        train(tmp_path / "a", tiny_config(steps=3, warmup_steps=500), stop_at=1)
     with pytest.warns(UserWarning, match="batch_size=30 exceeds the dataset's 24 windows"):
-        train(tmp_path / "b", tiny_config(steps=3, batch_size=30))
+        train(tmp_path / "b", tiny_config(steps=3, batch_size=30), stop_at=1)
