@@ -562,3 +562,23 @@ def test_warmup_longer_than_the_run_and_batches_larger_than_the_data_warn(tmp_pa
         train(tmp_path / "a", tiny_config(steps=3, warmup_steps=500), stop_at=1)
     with pytest.warns(UserWarning, match="batch_size=30 exceeds the dataset's 24 windows"):
         train(tmp_path / "b", tiny_config(steps=3, batch_size=30), stop_at=1)
+
+
+def test_a_run_whose_config_json_predates_the_resolved_policy_section_still_resumes(tmp_path):
+    from sheafpolicy.train.build import build_policy, resolve_config
+
+    dataset = SyntheticDataset()
+    config = tiny_config(steps=4, checkpoint_every=2, policy=TOY_POLICY)  # overrides only, as config.json held them
+
+    def trainer(config):
+        torch.manual_seed(0)
+        policy = build_policy(config, dataset.meta())
+        policy.fit_normalizer(dataset.normalizer_data())
+        return Trainer(config, policy, dataset, tmp_path, extra_state={"policy_config": policy.cfg.to_dict()})
+
+    trainer(config).fit(stop_at=2)
+    resolved = resolve_config(config, dataset.meta())
+    assert resolved.policy != config.policy and resolved.policy["sl_eta"] == 0.1
+    assert len(trainer(resolved).fit(resume=True)) == 2  # the same network: it resumes
+    with pytest.raises(ValueError, match=r"the config differs in policy: sl_eta 0.1 -> 0.05"):
+        trainer(resolved.replace(policy={**resolved.policy, "sl_eta": 0.05})).load()

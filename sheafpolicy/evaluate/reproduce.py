@@ -72,10 +72,13 @@ def _train(run_dir: Path, config: TrainConfig) -> float:
     from sheafpolicy.train.cli import train_run
     from sheafpolicy.train.trainer import config_changes
 
-    config = resolve_config(config, ReplayBuffer.open(config.data).attrs)
+    meta = ReplayBuffer.open(config.data).attrs
+    config = resolve_config(config, meta)
     saved = run_dir / "config.json"
     if saved.is_file():
-        changes = config_changes(TrainConfig.from_dict(json.loads(saved.read_text())).to_dict(), config.to_dict())
+        # resolved on both sides: a config.json from before the policy section was resolved compares by its network
+        previous = resolve_config(TrainConfig.from_dict(json.loads(saved.read_text())), meta)
+        changes = config_changes(previous.to_dict(), config.to_dict())
         if changes:
             raise ValueError(f"{run_dir} holds a run with another config ({'; '.join(changes)}): "
                              "remove it or use another --out")

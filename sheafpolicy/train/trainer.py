@@ -101,7 +101,12 @@ class TrainingInterrupted(KeyboardInterrupt):
 def config_changes(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
     """``"key: saved -> current"`` for every key (outside RESUMABLE_CHANGES) whose value differs."""
     keys = sorted(k for k in current.keys() | saved.keys() if current.get(k) != saved.get(k) and k not in RESUMABLE_CHANGES)
-    return [f"{k}: {saved.get(k)!r} -> {current.get(k)!r}" for k in keys]
+    return [f"{k}: {_describe_difference(saved.get(k), current.get(k))}" for k in keys]
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as JSON would read it back (tuples -> lists)."""
+    return json.loads(json.dumps(value))
 
 
 def _describe_difference(saved: Any, current: Any) -> str:
@@ -207,7 +212,12 @@ class Trainer:
         for group in ("model", "optimizer"):
             if group not in tensors:
                 raise CheckpointError(f"checkpoint {path}: no {group}.safetensors")
-        changed = config_changes(TrainConfig.from_dict(state["config"]).to_dict(), self.config.to_dict())
+        saved, current = TrainConfig.from_dict(state["config"]).to_dict(), self.config.to_dict()
+        if "policy_config" in state and "policy_config" in self.extra_state:
+            # the built networks decide: a config.json from before the policy section was written
+            # resolved names the same network by its preset and a few overrides
+            saved["policy"], current["policy"] = state["policy_config"], _plain(self.extra_state["policy_config"])
+        changed = config_changes(saved, current)
         if changed:
             raise ValueError(f"cannot resume {path}: the config differs in {', '.join(changed)}")
         for key in MATCH_ON_RESUME:
