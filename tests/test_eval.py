@@ -263,6 +263,8 @@ def test_each_setting_gets_its_own_folder_and_summary(toy_run, capsys):
     assert [folders[n]["weights"] for n in sorted(folders)] == ["ema", "raw", "ema"]
     assert folders["nominal_1ep_seed7"]["seed"] == 7 and folders["nominal_1ep"]["seed"] == 100_000
     assert folders["nominal_1ep"]["checkpoint"] == "step_00000003" and len(folders["nominal_1ep"]["manifest_sha256"]) == 64
+    assert _eval("--ckpt", str(toy_run / "checkpoints" / "step_00000003")) == 0  # one checkpoint: named, beside the others
+    assert (toy_run / "eval" / "nominal_1ep_step_00000003" / "summary.json").is_file()
 
 
 def test_out_is_checked_before_any_episode(toy_run, tmp_path, capsys, monkeypatch):

@@ -363,7 +363,7 @@ def test_a_second_training_into_a_locked_run_directory_is_refused_at_once(tmp_pa
 def test_a_fresh_run_refuses_a_directory_holding_a_run_without_checkpoints(tmp_path):
     import shutil
 
-    train(tmp_path, tiny_config(steps=3, checkpoint_every=10))
+    first = train(tmp_path, tiny_config(steps=3, checkpoint_every=10))
     shutil.rmtree(tmp_path / "checkpoints")  # as if killed before its first checkpoint
     metrics = (tmp_path / "metrics.csv").read_text()
     with pytest.raises(FileExistsError, match=r"already holds a run \(config.json, metrics.csv"):
@@ -371,7 +371,7 @@ def test_a_fresh_run_refuses_a_directory_holding_a_run_without_checkpoints(tmp_p
     assert (tmp_path / "metrics.csv").read_text() == metrics  # nothing deleted
     with pytest.raises(ValueError, match="lr"):  # --resume of another config
         train(tmp_path, tiny_config(steps=3, lr=3e-4), resume=True)
-    assert train(tmp_path, tiny_config(steps=3, checkpoint_every=10), resume=True) == train(tmp_path / "b", tiny_config(steps=3))
+    assert train(tmp_path, tiny_config(steps=3, checkpoint_every=10), resume=True) == first  # starts over
 
 
 @pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])

@@ -6,7 +6,8 @@ Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summ
 with ``--video``, MP4s to ``RUN_DIR/eval/<settings>/`` (or ``--out``), and prints a summary
 table. The folder name holds every setting that changes the numbers: the faults (or
 ``nominal``), the env options, the episode count, a non-default ``--seed`` and ``--no-ema``
-(e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_no-ema``); ``summary.json`` records them
+(e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_no-ema``; a ``--ckpt`` naming one
+checkpoint directory adds its name, e.g. ``nominal_20ep_step_00000500``); ``summary.json`` records them
 with the checkpoint and the weights (``ema`` or ``raw``) it evaluated. ``--out`` is checked
 before any episode runs: a file, an unwritable path or a folder holding an evaluation made with
 other settings is refused. Fault grammar: see ``sheafpolicy.evaluate.faults``.
@@ -83,14 +84,20 @@ def _slug(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "nominal"
 
 
-def output_name(args: argparse.Namespace) -> str:
-    """``RUN_DIR/eval/<this>``: every setting that changes the numbers (module docstring)."""
+def default_output(args: argparse.Namespace) -> Path:
+    """``RUN_DIR/eval/<name>``, the name holding every setting that changes the numbers (module
+    docstring). ``--ckpt`` naming one checkpoint directory adds its name, and the folder goes to its
+    run (not inside the checkpoint, which ``keep_checkpoints`` deletes in time)."""
+    ckpt = Path(args.ckpt)
     parts = [args.faults or "nominal", *args.env_option, f"{args.episodes}ep"]
     if args.seed != EVAL_SEED:
         parts.append(f"seed{args.seed}")
     if args.no_ema:
         parts.append("no-ema")
-    return _slug(" ".join(parts))
+    if (ckpt / "manifest.json").is_file():
+        parts.append(ckpt.name)
+        ckpt = ckpt.parent.parent
+    return ckpt / "eval" / _slug(" ".join(parts))
 
 
 def prepare_output(out: Path, settings: dict[str, Any]) -> None:
@@ -144,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
         env_options = parse_env_options(args.env_option)
         settings = _settings(args, env_options)
-        out = Path(args.out) if args.out else Path(args.ckpt) / "eval" / output_name(args)
+        out = Path(args.out) if args.out else default_output(args)
         prepare_output(out, settings)
         rows = evaluate_checkpoint(
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
