@@ -26,9 +26,12 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
     stamp = checkpoint.stat().st_mtime_ns
     summary = out / "latenttom_sl" / "seed_0" / "eval" / "nominal" / "summary.json"
     summary.unlink()  # as if interrupted during that evaluation
+    legacy = out / "nddp" / "seed_1" / "eval" / "nominal" / "summary.json"
+    legacy.write_text(json.dumps({k: v for k, v in json.loads(legacy.read_text()).items()
+                                  if k not in ("checkpoint", "manifest_sha256")}))  # names no checkpoint: redone
     assert reproduce_main(argv) == 0
     assert checkpoint.stat().st_mtime_ns == stamp  # finished training is not redone
-    assert summary.is_file()
+    assert summary.is_file() and json.loads(legacy.read_text())["checkpoint"] == "step_00000002"
     assert json.loads((out / "results.json").read_text())["results"] == first  # seeded: the redone eval agrees
     capsys.readouterr()
 

@@ -22,7 +22,8 @@ on a rerun; an interrupted training resumes from its newest checkpoint. Every ca
 keyed by everything that made it: a run directory by its full config (``config.json``), an
 evaluation by its episodes, faults, env options, seed, weights and the checkpoint it evaluated
 (``summary.json``). A rerun with other settings is refused, naming them, instead of reporting
-stale numbers under new labels. The dataset is extended to ``--collect-episodes`` when it holds
+stale numbers under new labels; a ``summary.json`` that names no checkpoint (written before
+results were keyed) cannot be checked and is evaluated again. The dataset is extended to ``--collect-episodes`` when it holds
 fewer (a store with more is refused). ``steps`` and ``seed`` belong to ``--steps`` / ``--seeds``:
 setting them in ``--config`` or an override is an error.
 """
@@ -96,11 +97,14 @@ def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str
                 "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir))}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
-        differ = [f"{k} {summary.get(k)!r} -> {v!r}" for k, v in settings.items() if summary.get(k) != v]
-        if differ:
-            raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
-                             "remove it or pass the settings it was made with")
-        return summary
+        if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone
+            print(f"   {out}: an evaluation that does not name its checkpoint; evaluating again")
+        else:
+            differ = [f"{k} {summary.get(k)!r} -> {v!r}" for k, v in settings.items() if summary.get(k) != v]
+            if differ:
+                raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
+                                 "remove it or pass the settings it was made with")
+            return summary
     rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides)
     summary = {**settings, **summarize(rows)}
     write_csv(rows, out / "episodes.csv")
