@@ -16,6 +16,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "SheafDiffusionConv": "sheafpolicy.sheaf.conv",
     "ConditionalUnet1D": "sheafpolicy.nn.unet",
+    "ConditionalResidualMLP": "sheafpolicy.nn.mlp_head",
     "EMA": "sheafpolicy.nn.ema",
     "PolicyConfig": "sheafpolicy.policy.config",
     "METHODS": "sheafpolicy.policy.config",
@@ -29,6 +30,7 @@ _LAZY = {
     "save_video": "sheafpolicy.envs",
     "record_episode": "sheafpolicy.envs",
     "ReplayBuffer": "sheafpolicy.data",
+    "LockedError": "sheafpolicy.data.lock",
     "SequenceDataset": "sheafpolicy.data",
     "collect": "sheafpolicy.data.collect",
     "TrainConfig": "sheafpolicy.train",
@@ -38,6 +40,7 @@ _LAZY = {
     "load_policy": "sheafpolicy.train",
     "load_checkpoint": "sheafpolicy.train",
     "CheckpointError": "sheafpolicy.train",
+    "TrainingInterrupted": "sheafpolicy.train",
     "evaluate_checkpoint": "sheafpolicy.evaluate",
     "evaluate_policy": "sheafpolicy.evaluate",
     "parse_faults": "sheafpolicy.evaluate",

@@ -111,6 +111,19 @@ def env():
     env.close()
 
 
+def test_hold_action_follows_the_action_mode():
+    from sheafpolicy.evaluate.rollout import hold_action
+
+    space = SimpleNamespace(shape=(2,))
+    delta = SimpleNamespace(name="toy", action_space=lambda agent: space)
+    np.testing.assert_array_equal(hold_action(delta, "arm0"), [0, 0])  # displacements: zeros hold still
+    absolute = SimpleNamespace(name="toy", action_mode="absolute", action_space=lambda agent: space)
+    with pytest.raises(ValueError, match="needs env.hold_action"):
+        hold_action(absolute, "arm0")
+    absolute.hold_action = lambda agent: np.array([0.3, -0.1])
+    np.testing.assert_allclose(hold_action(absolute, "arm0"), [0.3, -0.1])
+
+
 def test_frozen_arm_does_not_move(env):
     policy = ConstantPolicy()
     row, _ = run_episode(env, policy, seed=3, n_obs_steps=2, n_action_steps=1, faults=parse_faults("arm0=freeze:0:8", AGENTS))
@@ -222,7 +235,7 @@ def test_in_process_episodes_run_on_one_thread(toy_run, monkeypatch):
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        evaluator.evaluate_checkpoint(toy_run, 2, progress=False)
+        evaluator.evaluate_checkpoint(toy_run, 2, lockstep=1, progress=False)
         assert seen == [1, 1] and torch.get_num_threads() == 2  # restored afterwards
     finally:
         torch.set_num_threads(before)
@@ -239,3 +252,130 @@ def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
     assert np.all(gap(after) < gap(before))  # identity maps: the SL rounds shrink the disagreement
     path = plot_consensus_pca(before, after, AGENTS, tmp_path / "pca.png")
     assert path.stat().st_size > 0
+
+
+# ---------------------------------------------------------------- `sheafpolicy eval`: nothing lost or mislabelled
+
+
+def _eval(*args):
+    from sheafpolicy.evaluate import cli as eval_cli
+
+    return eval_cli.main(["--episodes", "1", "--workers", "1", *args])
+
+
+def test_each_setting_gets_its_own_folder_and_summary(toy_run, capsys):
+    import json
+
+    assert _eval("--ckpt", str(toy_run)) == 0
+    assert _eval("--ckpt", str(toy_run), "--no-ema") == 0
+    assert _eval("--ckpt", str(toy_run), "--seed", "7") == 0
+    out = capsys.readouterr().out
+    assert "weights:             ema of step_00000003" in out and "weights:             raw of step_00000003" in out
+    folders = {p.name: json.loads((p / "summary.json").read_text()) for p in (toy_run / "eval").iterdir()}
+    assert set(folders) == {"nominal_1ep", "nominal_1ep_no-ema", "nominal_1ep_seed7"}
+    assert [folders[n]["weights"] for n in sorted(folders)] == ["ema", "raw", "ema"]
+    assert folders["nominal_1ep_seed7"]["seed"] == 7 and folders["nominal_1ep"]["seed"] == 100_000
+    assert folders["nominal_1ep"]["checkpoint"] == "step_00000003" and len(folders["nominal_1ep"]["manifest_sha256"]) == 64
+    assert _eval("--ckpt", str(toy_run / "checkpoints" / "step_00000003")) == 0  # one checkpoint: named, beside the others
+    assert (toy_run / "eval" / "nominal_1ep_step_00000003" / "summary.json").is_file()
+
+
+def test_out_is_checked_before_any_episode(toy_run, tmp_path, capsys, monkeypatch):
+    import sheafpolicy.evaluate.cli as eval_cli
+
+    monkeypatch.setattr(eval_cli, "evaluate_checkpoint", lambda *a, **k: pytest.fail("an episode ran"))
+    (tmp_path / "file").write_text("x")
+    assert _eval("--ckpt", str(toy_run), "--out", str(tmp_path / "file")) == 2
+    assert "--out" in capsys.readouterr().err and (tmp_path / "file").read_text() == "x"
+    (tmp_path / "taken").mkdir()
+    (tmp_path / "taken" / "summary.json").write_text('{"faults": "arm0=delay:1", "episodes": 1}')
+    assert _eval("--ckpt", str(toy_run), "--out", str(tmp_path / "taken")) == 2
+    assert "holds an evaluation with other settings (faults 'arm0=delay:1' -> 'none'" in capsys.readouterr().err
+    assert _eval("--ckpt", str(toy_run), "--faults", "arm0=delay:99999999999999999999") == 2
+    assert "K counts control steps and must be <= 1000000000" in capsys.readouterr().err
+
+
+def test_a_checkpoint_without_ema_weights_is_not_evaluated_as_if_it_had_them(tmp_path, capsys):
+    from test_train import train_toy_run
+
+    train_toy_run(tmp_path / "raw", "nddp", ema=False)
+    assert _eval("--ckpt", str(tmp_path / "raw")) == 2
+    err = capsys.readouterr().err
+    assert "has no EMA weights (the run trained with ema=false); pass --no-ema" in err and err.count("\n") == 1
+    assert _eval("--ckpt", str(tmp_path / "raw"), "--no-ema") == 0
+    assert "weights:             raw" in capsys.readouterr().out
+
+
+def test_a_fault_after_the_last_step_warns(toy_run, tmp_path):
+    with pytest.warns(UserWarning, match=r"arm0=freeze:50:5 starts after the last step \(9\)"):
+        assert _eval("--ckpt", str(toy_run), "--faults", "arm0=freeze:50:5", "--out", str(tmp_path / "late")) == 0
+    with pytest.warns(UserWarning, match="arm1=delay:10 is not shorter than the episode"):
+        assert _eval("--ckpt", str(toy_run), "--faults", "arm1=delay:10", "--out", str(tmp_path / "delay")) == 0
+
+
+# ---------------------------------------------------------------- lockstep (vectorised) evaluation
+
+
+def _tiny_policy(method: str, env) -> "torch.nn.Module":
+    from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+
+    shapes = {a: {k: sp.shape for k, sp in env.observation_space(a).items()} for a in env.possible_agents}
+    cfg = PolicyConfig(method=method, agents=list(shapes), edges=[[0, 1]], obs_shapes=shapes, action_dims={a: 2 for a in shapes},
+                       horizon=4, n_obs_steps=2, n_action_steps=2, ego_dim=8, con_dim=8, encoder_hidden=(16,),
+                       down_dims=(8, 16), n_groups=4, diffusion_step_embed_dim=8, num_inference_steps=4,
+                       tom_hidden=(8,), confidence_hidden=8)
+    torch.manual_seed(0)
+    policy = LatentToMPolicy(cfg).eval()
+    g = torch.Generator().manual_seed(0)
+    data = {"obs": {a: {k: 2 * torch.rand(50, *s, generator=g) - 1 for k, s in shapes[a].items()} for a in shapes},
+            "action": {a: 0.2 * torch.rand(50, 2, generator=g) - 0.1 for a in shapes}}
+    policy.fit_normalizer(data)
+    return policy
+
+
+def _assert_same_rows(serial: list[dict], together: list[dict]) -> None:
+    """Equal rows; floats to rounding (batched matmuls round differently, ~1e-6 in the actions)."""
+    assert len(serial) == len(together)
+    for a, b in zip(serial, together):
+        assert a.keys() == b.keys()
+        for key in a:
+            assert b[key] == (pytest.approx(a[key], rel=1e-4, abs=1e-6) if isinstance(a[key], float) else a[key]), key
+
+
+@pytest.mark.parametrize("method", ["cdp", "latenttom_sl"])
+def test_lockstep_episodes_equal_the_serial_loop(method):
+    """K episodes in lockstep (one batched predict_action per step) give each episode the row the
+    serial loop gives it: the same seeds draw the same per-episode noise, faults included."""
+    from sheafpolicy.envs.pusht2 import PushT2Env
+    from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
+
+    envs = [PushT2Env(max_steps=14) for _ in range(4)]
+    policy = _tiny_policy(method, envs[0])
+    faults = parse_faults("arm0=noise:0.05;arm1=freeze:3:4", AGENTS)
+    assert lockstep_exact(policy.cfg, faults)
+    seeds = [11, 12, 13, 14]
+    serial = [run_episode(envs[0], policy, s, 2, 2, faults=faults)[0] for s in seeds]
+    together = [row for row, _ in run_episodes(envs, policy, seeds, 2, 2, faults=faults)]
+    assert len({r["pos_err"] for r in serial}) == 4  # the episodes differ from each other
+    _assert_same_rows(serial, together)
+    for env in envs:
+        env.close()
+    with pytest.raises(ValueError, match="one at a time"):
+        run_episodes(envs[:2], policy, [1, 2], 2, 2, faults=parse_faults("arm1=drop:0.5", AGENTS))
+
+
+def test_lockstep_is_used_only_where_exact(toy_run):
+    from sheafpolicy.evaluate import evaluate_checkpoint
+    from sheafpolicy.evaluate.rollout import lockstep_exact
+    from sheafpolicy.policy import PolicyConfig
+    from sheafpolicy.train.build import load_policy
+
+    cfg = load_policy(toy_run)[0].cfg
+    assert lockstep_exact(cfg, None) and not lockstep_exact(cfg, parse_faults("arm0=drop:0.1", AGENTS))
+    assert not lockstep_exact(PolicyConfig.from_dict({**cfg.to_dict(), "sampler": "ddpm"}), None)
+    together = evaluate_checkpoint(toy_run, 3, progress=False)  # default: lockstep
+    serial = evaluate_checkpoint(toy_run, 3, lockstep=1, progress=False)
+    assert [r["episode"] for r in together] == [0, 1, 2]
+    _assert_same_rows(serial, together)
+    with pytest.raises(ValueError, match="lockstep must be >= 1"):
+        evaluate_checkpoint(toy_run, 3, lockstep=0, progress=False)

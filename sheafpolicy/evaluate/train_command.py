@@ -11,7 +11,9 @@ start at :data:`PERIODIC_EVAL_SEED`, apart from ``sheafpolicy eval``'s, so watch
 select on the final test episodes. ``--resume`` continues from the newest checkpoint with the
 saved config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every``,
 ``keep_checkpoints``, ``eval_every`` and ``eval_episodes`` may change). Bad input exits with
-status 2 and one line naming the problem.
+status 2 and one line naming the problem (so do a busy or unwritable ``--out``, a run already
+in ``--out`` and a non-finite loss). SIGINT / SIGTERM finish the step, write a checkpoint and
+exit with 130 / 143.
 
 The flags, the config and the run itself are ``sheafpolicy.train.cli`` (the train layer may not
 import evaluation); this module only adds the rollouts.
@@ -23,12 +25,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from sheafpolicy.evaluate.evaluator import evaluate_policy
+from sheafpolicy.evaluate.evaluator import LOCKSTEP, evaluate_policy
 from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.report import summarize
-from sheafpolicy.train.checkpoint import CheckpointError
+from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.train.cli import parser, prepare_run, train_run
 from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.trainer import TrainingInterrupted
 
 __all__ = ["PERIODIC_EVAL_SEED", "RolloutEvaluation", "main"]
 
@@ -40,23 +43,25 @@ class RolloutEvaluation:
     """``on_evaluate`` for the trainer: ``(step, policy) -> {metric: mean over episodes}``.
 
     Runs ``episodes`` episodes with seeds ``seed, seed + 1, ...`` (the same ones at every
-    evaluation, so the rows are comparable) in one env made from the dataset's meta.
+    evaluation, so the rows are comparable) in envs made from the dataset's meta, up to
+    ``lockstep`` of them together where that is exact (``sheafpolicy.evaluate.evaluator``).
     """
 
-    def __init__(self, meta: dict[str, Any], episodes: int, seed: int = PERIODIC_EVAL_SEED):
+    def __init__(self, meta: dict[str, Any], episodes: int, seed: int = PERIODIC_EVAL_SEED, lockstep: int = LOCKSTEP):
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
-        self.env = make_env_for(meta)
+        self.envs = [make_env_for(meta) for _ in range(max(1, min(lockstep, episodes)))]
         self.episodes = episodes
         self.seed = seed
 
     def __call__(self, step: int, policy: Any) -> dict[str, float]:
-        rows = evaluate_policy(policy, self.env, self.episodes, seed=self.seed, progress=False)
+        rows = evaluate_policy(policy, self.envs, self.episodes, seed=self.seed, progress=False)
         summary = summarize(rows)
         return {name[: -len("_mean")]: value for name, value in summary.items() if name.endswith("_mean")}
 
     def close(self) -> None:
-        self.env.close()
+        for env in self.envs:
+            env.close()
 
 
 def _dataset_meta(config: TrainConfig) -> dict[str, Any]:
@@ -78,9 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         if config.eval_every > 0:
             evaluation = RolloutEvaluation(_dataset_meta(config), config.eval_episodes)
         summary = train_run(config, args.out, resume=args.resume, on_evaluate=evaluation)
-    except (ValueError, TypeError, FileNotFoundError, FileExistsError, CheckpointError) as exc:
-        print(f"sheafpolicy train: error: {exc}", file=sys.stderr)
-        return 2
+    except USER_ERRORS as exc:
+        return report("train", exc)
+    except TrainingInterrupted as exc:
+        print(f"sheafpolicy train: {exc}", file=sys.stderr)
+        return 128 + exc.signum
     finally:
         if evaluation is not None:
             evaluation.close()
