@@ -264,9 +264,9 @@ class PushT2Expert:
     @staticmethod
     def contact_anchors(axis_kind: int) -> np.ndarray:
         """Points ``[2, 2]`` (T frame) on the two contact lines: for a push along the T's y axis at
-        ``x = +-6.5 cm`` (on the bar); along its x axis on the bar's end (near its outer edge, for the
+        ``x = +-7 cm`` (on the bar); along its x axis on the bar's end (near its outer edge, for the
         lever) and on the stem's side."""
-        return np.array([[-0.065, 0.0], [0.065, 0.0]]) if axis_kind == 1 else np.array([[0.0, 0.045], [0.0, -0.055]])
+        return np.array([[-0.07, 0.0], [0.07, 0.0]]) if axis_kind == 1 else np.array([[0.0, 0.045], [0.0, -0.055]])
 
     @staticmethod
     def ray(env: PushT2Env, start: np.ndarray, d: np.ndarray) -> np.ndarray:

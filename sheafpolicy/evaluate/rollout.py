@@ -78,7 +78,7 @@ class EpisodeRun:
         self.agents = list(env.possible_agents)
         self.faults = faults or {agent: AgentFaults() for agent in self.agents}
         self.injector = FaultInjector(self.faults, np.random.default_rng([seed, 1]))
-        self.hold = {agent: hold_action(env, agent) for agent in self.agents}
+        hold_action(env, self.agents[0])  # an env that cannot hold an arm still fails here, not mid-episode
         self.history: dict[str, deque] = {agent: deque(maxlen=n_obs_steps) for agent in self.agents}
         self.queue: list[dict[str, np.ndarray]] = []
         self.generator = torch.Generator().manual_seed(seed)  # this episode's sampling noise
@@ -113,7 +113,9 @@ class EpisodeRun:
                       for k in range(self.n_action_steps)]
 
     def step(self) -> None:
-        actions = self.injector.act(self.t, self.queue.pop(0), self.hold)
+        # what holds an arm still now (zeros for displacement actions, the current command for targets)
+        hold = {agent: hold_action(self.env, agent) for agent in self.agents}
+        actions = self.injector.act(self.t, self.queue.pop(0), hold)
         self.obs, _, _, _, infos = self.env.step(actions)
         self.info = infos[self.agents[0]]
         self.t += 1
