@@ -125,7 +125,7 @@ def test_collect_writes_the_layout_and_resumes(tmp_path):
     attrs = buf.attrs
     assert attrs["options"]["friction"] == "asymmetric" and attrs["edges"] == [[0, 1]]
     assert set(buf.keys) == {"arm0/ego/eef", "arm1/ego/eef", "con/state", "arm0/action", "arm1/action"}
-    assert attrs["expert"]["attempts"] >= 2 and attrs["obs_shapes"]["arm0"]["con/state"] == [8]
+    assert attrs["expert"]["attempts"] >= 2 and attrs["obs_shapes"]["arm0"]["con/state"] == [12]
     first = buf.episode(0)
     buf = collect("pusht2", 3, out, resume=True, progress=False)
     assert buf.n_episodes == 3 and len(buf.attrs["episode_seeds"]) == 3

@@ -16,8 +16,13 @@ from sheafpolicy.train.metrics import read_metrics
 from sheafpolicy.train.sampler import StepBatchSampler
 from sheafpolicy.train.state import capture_rng_state, optimizer_from_payload, optimizer_to_payload, restore_rng_state
 
+from sheafpolicy.envs import make
+
 AGENTS = ("arm0", "arm1")
-N_OBS, HORIZON, EGO, CON, ACT = 2, 4, 2, 8, 2  # pusht2's sizes, so test_eval can roll checkpoints out
+_PUSHT2 = make("pusht2").observation_space("arm0")
+# pusht2's sizes, so test_eval can roll checkpoints out
+N_OBS, HORIZON, ACT = 2, 4, 2
+EGO, CON = _PUSHT2["ego/eef"].shape[0], _PUSHT2["con/state"].shape[0]
 
 
 class SyntheticSequences(torch.utils.data.Dataset):

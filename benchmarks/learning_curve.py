@@ -1,0 +1,171 @@
+"""Success against training steps, per task, method and recipe: which recipe learns, and where each
+method's curve flattens. Writes ``benchmarks/results/learning_curve.json`` (a list of records
+``{"task", "variant", "method", "recipe", "step", "success", "episodes", "ci95", "train_cpu_s"}``)
+after every evaluation, and ``docs/images/learning_curve_<task>.png``.
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
+        --recipes mlp16 [--episodes 50] [--points 4] [--root runs/learning_curve]
+
+Recipes are ``benchmarks/recipes.yaml`` entries: ``demos`` (expert episodes, collection seeds
+0..), ``env`` (task options, e.g. ``action_mode``), ``steps`` and ``train`` (TrainConfig overrides,
+``policy`` included). Each (task, variant, method, recipe) is one training with a checkpoint at
+every ``steps / points``; each checkpoint is evaluated on ``--episodes`` unseen starts (seeds
+555000..). Everything is resumable: the datasets, the runs (their checkpoints) and the records.
+Training runs on one torch thread, so ``train_cpu_s`` is the CPU time of one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "learning_curve.json"
+RECIPES = ROOT / "benchmarks" / "recipes.yaml"
+EVAL_SEED = 555000
+#: evaluation conditions per task variant: name -> (dataset options, evaluation env overrides)
+VARIANTS = {
+    "pusht2": {"nominal": ({}, {}), "asymmetric": ({}, {"friction": "asymmetric"})},
+    "transport_n": {"n4": ({"n_arms": 4}, {})},
+    "pour2": {"nominal": ({}, {})},
+}
+
+
+def cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def load_records() -> list[dict]:
+    return json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+
+
+def save_records(records: list[dict]) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".tmp")
+    tmp.write_text(json.dumps(records, indent=1))
+    os.replace(tmp, RESULTS)
+
+
+def dataset(root: Path, task: str, options: dict, demos: int) -> Path:
+    from sheafpolicy.data.collect import collect
+
+    name = "_".join([task, *(f"{k}-{v}" for k, v in sorted(options.items())), f"{demos}demos"])
+    path = root / "data" / f"{name}.zarr"
+    if not (path / "zarr.json").exists() or _episodes(path) < demos:
+        collect(task, demos, path, options=options, resume=path.exists(), progress=True)
+    return path
+
+
+def _episodes(path: Path) -> int:
+    from sheafpolicy.data import ReplayBuffer
+
+    return ReplayBuffer.open(path).n_episodes
+
+
+def train(root: Path, task: str, method: str, recipe_name: str, recipe: dict, data: Path, points: int) -> tuple[Path, float]:
+    """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory and CPU seconds."""
+    from sheafpolicy.train.cli import train_run
+    from sheafpolicy.train.checkpoint import list_checkpoints
+    from sheafpolicy.train.config import load_config
+
+    steps = int(recipe["steps"])
+    run = root / "runs" / task / recipe_name / method
+    every = steps // points
+    overrides = dict(recipe.get("train", {}))
+    config = load_config(None, [], base=dict(task=task, method=method, data=str(data), steps=steps, seed=0,
+                                              checkpoint_every=every, keep_checkpoints=points + 1, progress=True,
+                                              **overrides))
+    cpu_file = run / "train_cpu_s.json"
+    spent = json.loads(cpu_file.read_text())["seconds"] if cpu_file.exists() else 0.0
+    done = [s for s, _ in list_checkpoints(run)] if run.exists() else []
+    if not done or done[-1] < steps:
+        start = cpu_seconds()
+        train_run(config, run, resume=(run / "config.json").exists())
+        spent += cpu_seconds() - start
+        cpu_file.write_text(json.dumps({"seconds": spent}))
+    return run, spent
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", required=True, choices=sorted(VARIANTS))
+    ap.add_argument("--methods", nargs="+", default=["cdp", "nddp"])
+    ap.add_argument("--recipes", nargs="+", required=True)
+    ap.add_argument("--variants", nargs="*", help="evaluation conditions (default: all of the task's)")
+    ap.add_argument("--episodes", type=int, default=50)
+    ap.add_argument("--points", type=int, default=4, help="checkpoints per run (at k / points of the steps)")
+    ap.add_argument("--root", type=Path, default=ROOT / "runs" / "learning_curve")
+    ap.add_argument("--workers", type=int, default=1)
+    args = ap.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    from sheafpolicy.envs.properties import wilson_interval
+    from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
+    from sheafpolicy.train.checkpoint import list_checkpoints
+    from sheafpolicy.train.config import load_yaml
+
+    torch.set_num_threads(1)
+    recipes = load_yaml(RECIPES.read_text())
+    records = load_records()
+    for recipe_name in args.recipes:
+        if recipe_name not in recipes:
+            sys.exit(f"unknown recipe {recipe_name!r}; recipes are {sorted(recipes)}")
+        recipe = recipes[recipe_name]
+        data_options = {**recipe.get("env", {}), **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
+        data = dataset(args.root, args.task, data_options, int(recipe["demos"]))
+        for method in args.methods:
+            run, cpu = train(args.root, args.task, method, recipe_name, recipe, data, args.points)
+            for variant in args.variants or VARIANTS[args.task]:
+                overrides = VARIANTS[args.task][variant][1]
+                for step, ckpt in list_checkpoints(run):
+                    key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name, step=step)
+                    if any(all(r.get(k) == v for k, v in key.items()) and r["episodes"] == args.episodes
+                           for r in records):
+                        continue
+                    rows = evaluate_checkpoint(ckpt, args.episodes, workers=args.workers, progress=False,
+                                               env_overrides=overrides, seed=EVAL_SEED)
+                    wins = sum(bool(r["success"]) for r in rows)
+                    records.append({**key, "success": wins / len(rows), "episodes": len(rows),
+                                    "ci95": list(wilson_interval(wins, len(rows))),
+                                    "train_cpu_s": cpu * step / recipe["steps"]})
+                    save_records(records)
+                    print(f"{args.task}/{variant} {method} {recipe_name} step {step}: {wins}/{len(rows)}", flush=True)
+    plot(records, args.task)
+
+
+def plot(records: list[dict], task: str) -> None:
+    """Success (with 95% intervals) against steps: one panel per variant, a line per (method, recipe)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mine = [r for r in records if r["task"] == task]
+    variants = sorted({r["variant"] for r in mine})
+    if not variants:
+        return
+    fig, axes = plt.subplots(1, len(variants), figsize=(5.5 * len(variants), 4), squeeze=False)
+    for ax, variant in zip(axes[0], variants):
+        for method, recipe in sorted({(r["method"], r["recipe"]) for r in mine if r["variant"] == variant}):
+            pts = sorted((r["step"], r["success"], *r["ci95"]) for r in mine
+                         if (r["variant"], r["method"], r["recipe"]) == (variant, method, recipe))
+            steps, rate, lo, hi = zip(*pts)
+            line, = ax.plot(steps, rate, marker="o", label=f"{method} / {recipe}")
+            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
+        ax.set(title=f"{task} ({variant})", xlabel="training steps", ylabel="success", ylim=(0, 1))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    out = ROOT / "docs" / "images" / f"learning_curve_{task}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
