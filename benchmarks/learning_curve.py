@@ -4,7 +4,7 @@ method's curve flattens. Writes ``benchmarks/results/learning_curve.json`` (a li
 after every evaluation, and ``docs/images/learning_curve_<task>.png``.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
-        --recipes mlp16 [--episodes 50] [--points 4] [--root runs/learning_curve]
+        --recipes mlp_h16 [--episodes 50] [--points 4] [--root runs/learning_curve]
 
 Recipes are ``benchmarks/recipes.yaml`` entries: ``demos`` (expert episodes, collection seeds
 0..), ``env`` (task options, e.g. ``action_mode``), ``steps`` and ``train`` (TrainConfig overrides,
