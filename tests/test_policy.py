@@ -158,6 +158,66 @@ def test_agent_module_acts_like_the_joint_policy():
         LatentToMPolicy(make_config("cdp")).agent(0)
 
 
+@pytest.mark.parametrize("method, overrides", [
+    ("latenttom_sl", dict(n=3, edges=[[0, 1], [1, 2], [0, 2]], restriction_maps="orthogonal", image=True)),
+    ("latenttom_sl", dict(n=3, tom_predictor="shared", sl_confidence_weighted=True, raw_lowdim_to_head=True)),
+    ("latenttom", dict(n=3, con_dim={"arm0": 6, "arm1": 8, "arm2": 5}, restriction_maps="orthogonal", edge_dim=4)),
+    ("ncddp", dict(n=2, head="mlp", mlp_width=16, mlp_blocks=1)),
+    ("nddp", dict(n=2)),
+])
+def test_an_agent_rebuilt_from_the_config_holds_only_its_own_weights(method, overrides):
+    """AgentPolicy.build lays out agent i's modules from the config alone; policy.agent(i)'s weights
+    fill them exactly (strict), and the result acts, predicts and runs SL rounds like the original."""
+    from sheafpolicy.policy import AgentPolicy
+
+    torch.manual_seed(0)
+    n = overrides.pop("n")
+    image = overrides.pop("image", False)
+    cfg = make_config(method, n=n, image=image, **overrides)
+    policy = LatentToMPolicy(cfg).eval()
+    batch = make_batch(cfg)
+    policy.fit_normalizer(normalizer_data(batch))
+    noise = make_noise(cfg)
+    for i, a in enumerate(cfg.agents):
+        original = policy.agent(i)
+        rebuilt = AgentPolicy.build(cfg, a)
+        rebuilt.load_state_dict(original.state_dict(), strict=True)
+        keys = set(rebuilt.state_dict())
+        assert not any(k.startswith("normalizer.") and not k.startswith(f"normalizer.{a}/") for k in keys if k != "normalizer.fitted")
+        neighbours = policy.graph.neighbors(i)
+        assert {k.split(".")[1] for k in keys if k.startswith("tom.")} == ({str(v) for v in neighbours} if cfg.tom_predictor == "per_edge" and method.startswith("latenttom") else set())
+        if "sheaf.maps.fixed" in keys:  # the maps of its own edges only
+            assert rebuilt.state_dict()["sheaf.maps.fixed"].shape[1] == len(neighbours)
+        torch.testing.assert_close(rebuilt.act(batch["obs"][a], noise=noise[a]), original.act(batch["obs"][a], noise=noise[a]))
+        h_ego, h_con = rebuilt.encode(batch["obs"][a])
+        torch.testing.assert_close(rebuilt.act(batch["obs"][a], noise=noise[a], h_con=h_con, h_ego=h_ego),
+                                   original.act(batch["obs"][a], noise=noise[a]))
+        if method.startswith("latenttom"):
+            torch.testing.assert_close(rebuilt.predict_neighbours(h_con), original.predict_neighbours(h_con))
+    with pytest.raises(ValueError, match="unknown agent 'arm9'"):
+        AgentPolicy.build(cfg, "arm9")
+
+
+def test_decentralized_confidence_weighted_rounds_equal_the_joint_exchange():
+    """Each agent's rounds with w = 1 - c from its embedding before the first round give exchange's result."""
+    torch.manual_seed(0)
+    cfg = make_config("latenttom_sl", n=3, edges=[[0, 1], [1, 2], [0, 2]], sl_steps=3, sl_eta=0.3,
+                      sl_confidence_weighted=True, restriction_maps="orthogonal")
+    policy = LatentToMPolicy(cfg).eval()
+    for p in policy.sheaf.parameters():
+        p.data.normal_()
+    h = [torch.randn(2, 8) for _ in range(3)]
+    direct = policy.exchange(h)
+    agents = [policy.agent(i) for i in range(3)]
+    weights = [ag.consensus_weight(h[i]) for i, ag in enumerate(agents)]
+    assert all(w is not None and w.shape == (2,) for w in weights)
+    state = list(h)
+    for _ in range(cfg.sl_steps):
+        state = [ag.consensus_step(state[i], {j: state[j] for j in ag.neighbours}, weights[i]) for i, ag in enumerate(agents)]
+    for x, y in zip(direct, state):
+        torch.testing.assert_close(x, y)
+
+
 def test_sl_with_many_steps_conditions_every_agent_on_the_average():
     """latenttom_sl with T -> infinity (identity maps, connected graph) = every agent acting on mean_u h_u^con."""
     torch.manual_seed(0)

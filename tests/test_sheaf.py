@@ -284,3 +284,24 @@ def test_edge_dim_is_honoured_without_edges():
     assert CellularSheaf(AgentGraph.chain(3), 4, 2, maps="general").restriction_maps()[0].shape == (2, 2, 4)
     with pytest.raises(ValueError, match="identity maps need"):
         CellularSheaf(empty, 4, 2)  # as with edges
+
+
+@pytest.mark.parametrize("node_dim, kwargs", [
+    (4, dict(maps="orthogonal", init="random")),
+    ([3, 4, 5, 4], dict(edge_dim=[2, 3, 3, 2], maps="general", init="random")),
+    (4, {}),
+])
+def test_the_star_of_a_node_keeps_its_row_of_the_laplacian(node_dim, kwargs):
+    """CellularSheaf.star(v): only v's edges, maps fixed; its Laplacian's row v is the sheaf's."""
+    torch.manual_seed(0)
+    sheaf = CellularSheaf(AgentGraph([(0, 1), (1, 2), (2, 3), (0, 3)], num_nodes=4), node_dim, **kwargs)
+    x = sheaf.pack([torch.randn(2, d) for d in sheaf.node_dims])
+    full = sheaf.unpack(sheaf.laplacian(x))
+    for v in range(4):
+        star = sheaf.star(v)
+        assert star.num_edges == 2 and star.graph.neighbors(v) == sheaf.graph.neighbors(v)
+        assert all(v in edge for edge in star.graph.edges.T.tolist())
+        assert not any(p.requires_grad for p in star.parameters())
+        torch.testing.assert_close(star.unpack(star.laplacian(x))[v], full[v].detach())
+    with pytest.raises(ValueError, match="out of range"):
+        sheaf.star(4)

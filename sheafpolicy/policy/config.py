@@ -28,6 +28,8 @@ METHODS = ("cdp", "nddp", "ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
 WHOLE_EMBEDDING_METHODS = ("cdp", "ncddp", "ncddp_proj")
 #: the methods trained with the consensus loss L_nc (and so with a sheaf)
 CONSENSUS_METHODS = ("ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
+#: the methods with ToM predictors and a confidence predictor
+TOM_METHODS = ("latenttom", "latenttom_sl")
 MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
 #: learnable maps that L_nc can shrink to zero (docs/method.md, departure 6): refused for CONSENSUS_METHODS
 SHRINKABLE_MAPS = ("diagonal", "general")

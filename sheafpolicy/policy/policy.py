@@ -57,7 +57,7 @@ from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.nn.unet import ConditionalUnet1D
 from sheafpolicy.policy import losses
 from sheafpolicy.policy.agent import AgentPolicy
-from sheafpolicy.policy.config import CONSENSUS_METHODS, WHOLE_EMBEDDING_METHODS, PolicyConfig
+from sheafpolicy.policy.config import CONSENSUS_METHODS, TOM_METHODS, WHOLE_EMBEDDING_METHODS, PolicyConfig
 from sheafpolicy.policy.consensus import local_consensus_step
 from sheafpolicy.policy.modules import SharedToMPredictor, confidence_trunk, tom_predictor
 from sheafpolicy.policy.observations import crop_size, lowdim_condition, member_lowdim_keys, prepare_observation
@@ -79,6 +79,19 @@ def _embedding_dims(cfg: PolicyConfig, split: bool) -> tuple[list[int], list[int
     ego = [cfg.dim_of("ego_dim", a) if split else 0 for a in cfg.agents]
     con = [cfg.dim_of("con_dim", a) + (0 if split else cfg.dim_of("ego_dim", a)) for a in cfg.agents]
     return ego, con
+
+
+def _sheaf_dims(cfg: PolicyConfig) -> list[int]:
+    """The sheaf's node stalks: ``d_con`` per agent, or for ``ncddp_proj`` its projection's dims."""
+    con_dims = _embedding_dims(cfg, cfg.method not in WHOLE_EMBEDDING_METHODS)[1]
+    return [cfg.nc_projection_dim or d for d in con_dims] if cfg.method == "ncddp_proj" else con_dims
+
+
+def _sheaf(cfg: PolicyConfig) -> CellularSheaf | None:
+    """The (untrained) sheaf on the agent graph of a method trained with L_nc, else None."""
+    if cfg.method not in CONSENSUS_METHODS:
+        return None
+    return CellularSheaf(_graph(cfg), node_dim=_sheaf_dims(cfg), edge_dim=cfg.edge_dim, maps=cfg.restriction_maps)
 
 
 def _encoder_shapes(cfg: PolicyConfig, agent: str) -> dict[str, tuple[int, ...]]:
@@ -183,7 +196,7 @@ class LatentToMPolicy(nn.Module):
         self.graph = _graph(cfg)
         self.split = cfg.method not in WHOLE_EMBEDDING_METHODS
         self.uses_sheaf = cfg.method in CONSENSUS_METHODS
-        self.uses_tom = cfg.method in ("latenttom", "latenttom_sl")
+        self.uses_tom = cfg.method in TOM_METHODS
         n = cfg.num_agents
         if self.uses_tom and self.graph.num_edges == 0:
             raise ValueError(f"method {cfg.method!r} needs at least one edge between agents")
@@ -201,15 +214,10 @@ class LatentToMPolicy(nn.Module):
 
         # ncddp_proj: L_nc acts on a learned linear projection of each agent's embedding
         self.nc_projections = None
-        sheaf_dims = self.con_dims
         if cfg.method == "ncddp_proj":
-            sheaf_dims = [cfg.nc_projection_dim or d for d in self.con_dims]
+            sheaf_dims = _sheaf_dims(cfg)
             self.nc_projections = ModuleStack([nn.Linear(d, p) for d, p in zip(self.con_dims, sheaf_dims)])
-        self.sheaf = (
-            CellularSheaf(self.graph, node_dim=sheaf_dims, edge_dim=cfg.edge_dim, maps=cfg.restriction_maps)
-            if self.uses_sheaf
-            else None
-        )
+        self.sheaf = _sheaf(cfg)
         self.register_buffer("pairs", self.graph.edge_index.clone(), persistent=False)  # [2, P]: u -> v
         self.tom: nn.Module | None = None
         if self.uses_tom:

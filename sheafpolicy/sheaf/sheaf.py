@@ -136,6 +136,26 @@ class CellularSheaf(nn.Module):
             maps = eye.expand(2, self.num_edges, -1, -1)
         return maps[0], maps[1]
 
+    @torch.no_grad()
+    def star(self, v: int) -> CellularSheaf:
+        r"""The sheaf on the edges at node ``v`` only: every node (and node index) kept, every other
+        edge removed, the maps :math:`F_{u \trianglelefteq e}, F_{v \trianglelefteq e}` of ``v``'s edges
+        fixed at their current values (identity maps stay identity). Row ``v`` of its Laplacian is
+        row ``v`` of this sheaf's, so it is all agent ``v`` needs for its own consensus rounds."""
+        if not 0 <= v < self.num_nodes:
+            raise ValueError(f"CellularSheaf.star: node {v} out of range for {self.num_nodes} nodes")
+        incident = ((self.edges[0] == v) | (self.edges[1] == v)).nonzero().flatten().tolist()
+        graph = AgentGraph(self.graph.edges[:, incident], num_nodes=self.num_nodes)
+        edge_dims = [self.edge_dims[e] for e in incident] or None
+        if self.maps.kind == "identity":
+            return CellularSheaf(graph, self.node_dims, edge_dims, maps="identity")
+        f_u, f_v = (f[incident].detach().clone() for f in self.restriction_maps())
+        if not self.layout.uniform:  # the unpadded [d_e, d_u] blocks
+            ends = self.graph.edges[:, incident].tolist()
+            f_u = [f_u[i, : d, : self.node_dims[u]] for i, (d, u) in enumerate(zip(edge_dims or [], ends[0]))]
+            f_v = [f_v[i, : d, : self.node_dims[w]] for i, (d, w) in enumerate(zip(edge_dims or [], ends[1]))]
+        return CellularSheaf(graph, self.node_dims, edge_dims, maps=(f_u, f_v))
+
     def _padded(self, x: Tensor) -> Tensor:
         if not isinstance(x, Tensor):
             raise TypeError(f"CellularSheaf: a cochain must be a Tensor, got {type(x).__name__}")
