@@ -45,6 +45,11 @@ _LAZY = {
     "evaluate_policy": "sheafpolicy.evaluate",
     "parse_faults": "sheafpolicy.evaluate",
     "AgentFaults": "sheafpolicy.evaluate",
+    "export_agents": "sheafpolicy.deploy.export",
+    "load_agent": "sheafpolicy.deploy.artifacts",
+    "AgentRuntime": "sheafpolicy.deploy.runtime",
+    "ZmqTransport": "sheafpolicy.deploy.transport",
+    "run_deployment": "sheafpolicy.deploy.deployment",
 }
 
 __all__ = ["AgentGraph", "CellularSheaf", "SheafLearner", *_LAZY]

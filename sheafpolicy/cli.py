@@ -14,6 +14,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("sheafpolicy.evaluate.cli", "evaluate a trained policy with seeded rollouts"),
     "demo": ("sheafpolicy.evaluate.demo", "the main job on an embedded default"),
     "reproduce": ("sheafpolicy.evaluate.reproduce", "the paper's protocol for one task"),
+    "export": ("sheafpolicy.deploy.export", "write one folder per agent (its own weights and settings) for deployment"),
+    "agent": ("sheafpolicy.deploy.agent_cli", "one robot's policy process: own observations in, actions out"),
+    "deploy": ("sheafpolicy.deploy.cli", "episodes with one process per agent over a real transport (loopback)"),
 }
 
 
