@@ -78,7 +78,8 @@ def deployment_summary(result: DeploymentResult) -> dict[str, Any]:
         "latency_p99_ms": _percentile_ms(latency, 99),
         "rounds_share_p50": round(float(np.median(share)), 4) if share else None,
         "bytes_per_planning_step": round(float(np.mean([log.bytes for log in logs])), 1) if logs else None,
-        "bytes_per_control_step": round(sum(log.bytes for log in logs) / steps, 1) if steps else None,
+        # everything every process sent (observations, chunks, consensus), over every control step
+        "bytes_per_control_step": round(sum(c["sent_bytes"] for c in result.counts.values()) / steps, 1) if steps else None,
         "missed_deadlines": sum(len(log.missing) for log in logs),
         "messages": result.counts,
     }
