@@ -163,8 +163,8 @@ class Simulator:
             executed.append(np.stack([np.asarray(actions[a], np.float32) for a in self.agents]))
             run.queue = [actions]
             run.step()
-            if self.period:
-                tick += self.period
+            if self.period:  # a fixed rate; a step that overran is not made up for by rushing the next ones
+                tick = max(tick + self.period, time.monotonic())
                 time.sleep(max(0.0, tick - time.monotonic()))
         row, _ = run.result()
         return row, np.stack(executed), logs
