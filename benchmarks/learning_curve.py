@@ -44,11 +44,18 @@ def load_records() -> list[dict]:
     return json.loads(RESULTS.read_text()) if RESULTS.exists() else []
 
 
-def save_records(records: list[dict]) -> None:
+def add_record(record: dict) -> list[dict]:
+    """Append ``record`` to the results file under its lock (several runs of this script may share
+    it), atomically; returns every record."""
+    from filelock import FileLock
+
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS.with_suffix(".tmp")
-    tmp.write_text(json.dumps(records, indent=1))
-    os.replace(tmp, RESULTS)
+    with FileLock(str(RESULTS) + ".lock"):
+        records = [*load_records(), record]
+        tmp = RESULTS.with_suffix(".tmp")
+        tmp.write_text(json.dumps(records, indent=1))
+        os.replace(tmp, RESULTS)
+    return records
 
 
 def dataset(root: Path, task: str, options: dict, demos: int) -> Path:
@@ -112,7 +119,6 @@ def main() -> None:
 
     torch.set_num_threads(1)
     recipes = load_yaml(RECIPES.read_text())
-    records = load_records()
     for recipe_name in args.recipes:
         if recipe_name not in recipes:
             sys.exit(f"unknown recipe {recipe_name!r}; recipes are {sorted(recipes)}")
@@ -126,17 +132,16 @@ def main() -> None:
                 for step, ckpt in list_checkpoints(run):
                     key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name, step=step)
                     if any(all(r.get(k) == v for k, v in key.items()) and r["episodes"] == args.episodes
-                           for r in records):
+                           for r in load_records()):
                         continue
                     rows = evaluate_checkpoint(ckpt, args.episodes, workers=args.workers, progress=False,
                                                env_overrides=overrides, seed=EVAL_SEED)
                     wins = sum(bool(r["success"]) for r in rows)
-                    records.append({**key, "success": wins / len(rows), "episodes": len(rows),
-                                    "ci95": list(wilson_interval(wins, len(rows))),
-                                    "train_cpu_s": cpu * step / recipe["steps"]})
-                    save_records(records)
+                    add_record({**key, "success": wins / len(rows), "episodes": len(rows),
+                                "ci95": list(wilson_interval(wins, len(rows))),
+                                "train_cpu_s": cpu * step / recipe["steps"]})
                     print(f"{args.task}/{variant} {method} {recipe_name} step {step}: {wins}/{len(rows)}", flush=True)
-    plot(records, args.task)
+    plot(load_records(), args.task)
 
 
 def plot(records: list[dict], task: str) -> None:

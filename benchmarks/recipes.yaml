@@ -23,3 +23,12 @@ mlp_h16_abs:
   steps: 8000
   train: {batch_size: 64, lr: 1.0e-3, warmup_steps: 200,
           policy: {head: mlp, horizon: 16, n_action_steps: 8, mlp_width: 256, mlp_blocks: 3}}
+
+# mlp_h16_abs with twice the demonstrations and three times the steps (mlp_h16_abs had not
+# flattened at 8000 steps: CDP 22% -> 48% -> 54% -> 62% at 2k/4k/6k/8k on pusht2 nominal).
+mlp_h16_abs_long:
+  demos: 600
+  env: {action_mode: absolute}
+  steps: 24000
+  train: {batch_size: 64, lr: 1.0e-3, warmup_steps: 500,
+          policy: {head: mlp, horizon: 16, n_action_steps: 8, mlp_width: 256, mlp_blocks: 3}}
