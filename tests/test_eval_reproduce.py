@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -18,7 +19,10 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
     first = json.loads((out / "results.json").read_text())["results"]
     assert set(first) == {"nddp", "latenttom_sl"} and set(first["nddp"]) == {"0", "1"}
     assert set(first["nddp"]["0"]["eval"]) == {"nominal", "asymmetric_friction"}
-    assert "## asymmetric_friction" in (out / "results.md").read_text()
+    text = (out / "results.md").read_text()
+    assert "## asymmetric_friction" in text and "recipe mlp_h16_abs_long" in text
+    # success pooled over both seeds' episodes, with its Wilson interval
+    assert "success, all episodes (95% CI)" in text and re.search(r"\b[0-4]/4 \[\d+%, \d+%\]", text)
     for figure in ("training_curves.png", "success.png", "consensus_pca_nddp.png", "consensus_pca_latenttom_sl.png",
                    "videos/latenttom_sl/episode_000.mp4", "videos/latenttom_sl/episode_000.png"):
         assert (out / figure).stat().st_size > 0, figure
@@ -60,12 +64,26 @@ def test_reproduce_extends_a_partial_dataset_and_refuses_a_larger_one(tmp_path):
 
     data = tmp_path / "dataset.zarr"
     collect("pusht2", 2, data, options={"obs_mode": "state"}, progress=False)
-    args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state")
+    args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state", recipe="mlp_h16", task_option=[])
     _prepare_dataset(args, data)
     buf = ReplayBuffer.open(data)
     assert buf.n_episodes == 3 and buf.attrs["episode_seeds"][:2] == [0, 1]
     with pytest.raises(ValueError, match="holds 3 demonstrations, more than --collect-episodes 2"):
         _prepare_dataset(Namespace(**{**vars(args), "collect_episodes": 2}), data)
+    # a complete store collected with other task options is refused, not reused under the new ones
+    with pytest.raises(ValueError, match=r"collected with other task options \(stored, given\): \{'action_mode': \('delta', 'absolute'\)\}"):
+        _prepare_dataset(Namespace(**{**vars(args), "recipe": "mlp_h16_abs"}), data)
+    with pytest.raises(ValueError, match="--task-option 'n_arms' is not of the form KEY=VALUE"):
+        _prepare_dataset(Namespace(**{**vars(args), "task_option": ["n_arms"]}), data)
+
+
+def test_message_drop_is_swept_only_for_methods_that_exchange_messages():
+    from sheafpolicy.evaluate.reproduce import SWEEPS, sweeps_for
+
+    assert "drop" in sweeps_for("latenttom_sl") and sweeps_for("latenttom_sl") == SWEEPS
+    for method in ("cdp", "nddp", "latenttom"):
+        assert set(sweeps_for(method)) == {"freeze", "delay", "noise"}
+    assert [n for n, _ in SWEEPS["freeze"][1]] == [2, 5, 10, 20, 40]
 
 
 def test_reproduce_rejects_bad_budgets(capsys):
@@ -86,7 +104,7 @@ def test_fault_sweeps_use_their_own_episode_count(tmp_path, capsys):
     evals = json.loads((out / "results.json").read_text())["results"]["latenttom_sl"]["0"]["eval"]
     assert evals["nominal"]["episodes"] == 2
     sweeps = {name: s for name, s in evals.items() if name not in ("nominal", "asymmetric_friction")}
-    assert len(sweeps) == 12 and {s["episodes"] for s in sweeps.values()} == {1}
+    assert len(sweeps) == 14 and {s["episodes"] for s in sweeps.values()} == {1}
     assert evals["drop_1.0"]["faults"] == "arm0=drop:1.0"
     text = (out / "results.md").read_text()
     for fault in ("freeze", "delay", "drop", "noise"):

@@ -72,13 +72,14 @@ def summary_table(results: dict[str, dict[str, Any]]) -> str:
     return format_table(header, [r for r in rows if any(c != "-" for c in r[1:])])
 
 
-def parse_env_options(items: list[str]) -> dict[str, Any]:
-    """``["friction=asymmetric", "max_steps=60"]`` -> ``{"friction": "asymmetric", "max_steps": 60}`` (YAML scalars)."""
+def parse_env_options(items: list[str], flag: str = "--env-option") -> dict[str, Any]:
+    """``["friction=asymmetric", "max_steps=60"]`` -> ``{"friction": "asymmetric", "max_steps": 60}`` (YAML
+    scalars); a malformed item is a ValueError naming ``flag``."""
     options = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise ValueError(f"--env-option {item!r} is not of the form KEY=VALUE")
+            raise ValueError(f"{flag} {item!r} is not of the form KEY=VALUE")
         options[key.strip()] = load_yaml(value)
     return options
 

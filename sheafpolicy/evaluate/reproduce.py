@@ -2,15 +2,20 @@
 
 For every method (CDP, NDDP, NCDDP, LatentToM, LatentToM+SL) and seed: train on the same expert
 dataset with the same config (same backbone, data, steps), then evaluate on the same episode
-seeds. ``pusht2`` is evaluated twice: nominal friction and the out-of-distribution asymmetric
+seeds. The config is a training recipe (``--recipe``, default
+:data:`~sheafpolicy.train.recipes.PROTOCOL_RECIPE`: its demonstrations, task options, steps and
+TrainConfig overrides), then ``--config``, then ``key=value`` overrides; ``--task-option`` sets
+options of the dataset's task (``n_arms=4``, ``con_view=local``), which evaluation keeps. ``pusht2`` is evaluated twice: nominal friction and the out-of-distribution asymmetric
 friction (trained on nominal data, as in the paper). ``--robustness`` adds fault sweeps
 (freeze length, observation delay, message drop, consensus noise) for CDP, NDDP, LatentToM and
-LatentToM+SL. Layout of ``--out``::
+LatentToM+SL; message drop only for the methods that exchange messages at inference
+(:data:`~sheafpolicy.policy.config.MESSAGE_METHODS`). Layout of ``--out``::
 
     dataset.zarr                     the expert data (collected once)
     <method>/seed_<k>/               a run directory (train CLI layout)
     <method>/seed_<k>/eval/<name>/   episodes.csv + summary.json per evaluation
-    results.json, results.md         the table (mean +- std over seeds) and the commands
+    results.json, results.md         the table (mean +- std over seeds, success with its 95% Wilson
+                                     interval over every seed's episodes) and the commands
     training_curves.png              diffusion loss per method (every seed, and their mean)
     success.png                      success per method and condition (mean +- std, seeds as dots)
     consensus_pca_<method>.png       seed 0's consensus embeddings over one episode, before/after SL
@@ -39,15 +44,17 @@ from pathlib import Path
 from typing import Any
 
 from sheafpolicy.data.errors import USER_ERRORS, report
+from sheafpolicy.envs.properties import wilson_interval
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
-from sheafpolicy.policy.config import METHODS
+from sheafpolicy.policy.config import MESSAGE_METHODS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
 from sheafpolicy.train.config import TrainConfig, load_config, parse_overrides, read_config_file
+from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, get_recipe
 
 __all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
 
@@ -55,11 +62,18 @@ ALL_METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
 ROBUSTNESS_METHODS = ("cdp", "nddp", "latenttom", "latenttom_sl")
 #: fault sweeps on arm0: (name, x label, [(severity, spec)])
 SWEEPS = {
-    "freeze": ("freeze length (control steps, from step 20)", [(n, f"arm0=freeze:20:{n}") for n in (10, 20, 40)]),
+    "freeze": ("freeze length (control steps, from step 20)", [(n, f"arm0=freeze:20:{n}") for n in (2, 5, 10, 20, 40)]),
     "delay": ("observation delay of arm0 (control steps)", [(k, f"arm0=delay:{k}") for k in (1, 2, 4)]),
     "drop": ("message drop probability at arm0", [(p, f"arm0=drop:{p}") for p in (0.25, 0.5, 1.0)]),
     "noise": ("consensus-observation noise std at arm0", [(s, f"arm0=noise:{s}") for s in (0.02, 0.05, 0.1)]),
 }
+
+
+def sweeps_for(method: str) -> dict[str, tuple[str, list]]:
+    """The fault sweeps that can affect ``method``: message drop only where messages are exchanged."""
+    return {name: sweep for name, sweep in SWEEPS.items() if name != "drop" or method in MESSAGE_METHODS}
+
+
 #: extra evaluation conditions per task: name -> env option overrides.
 CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
 
@@ -118,7 +132,14 @@ def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.data.collect import collect
 
-    held = ReplayBuffer.open(data).n_episodes if data.exists() else 0
+    options = _task_options(args)
+    held = 0
+    if data.exists():
+        store = ReplayBuffer.open(data)
+        held, stored = store.n_episodes, store.attrs.get("options", {})
+        clash = {k: (stored.get(k), v) for k, v in options.items() if stored.get(k) != v}
+        if clash:
+            raise ValueError(f"{data} was collected with other task options (stored, given): {clash}; use another --out")
     if held > args.collect_episodes:
         raise ValueError(f"{data} holds {held} demonstrations, more than --collect-episodes {args.collect_episodes}: "
                          f"pass --collect-episodes {held} or use another --out")
@@ -126,7 +147,13 @@ def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
         print(f"collecting {args.collect_episodes - held} expert episodes of {args.task} -> {data} "
               f"({held} there, {args.collect_episodes} wanted)")
         collect(args.task, args.collect_episodes, data, workers=args.workers, resume=data.exists(),
-                options={"obs_mode": args.obs_mode})
+                options=options)
+
+
+def _task_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The dataset's task options: the recipe's, then ``--obs-mode`` and ``--task-option``."""
+    return {**get_recipe(args.recipe).env, "obs_mode": args.obs_mode,
+            **parse_env_options(args.task_option, flag="--task-option")}
 
 
 def _refuse_fixed_keys(args: argparse.Namespace) -> None:
@@ -158,7 +185,8 @@ def _format_mean_std(values: list[float]) -> str:
 def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str:
     present = {k for seeds in results.values() for s in seeds.values() for k in s["eval"].get(condition, {})}
     metrics = [(m, label) for m, (label, _) in METRIC_LABELS.items() if f"{m}_mean" in present and m != "steps"]
-    header = ["method", "seeds", *(label for _, label in metrics), "outcomes (all seeds)", "train time (s)"]
+    header = ["method", "seeds", *(label for _, label in metrics), "success, all episodes (95% CI)",
+              "outcomes (all seeds)", "train time (s)"]
     rows = []
     for method, seeds in results.items():
         summaries = [s["eval"][condition] for s in seeds.values() if condition in s["eval"]]
@@ -169,6 +197,9 @@ def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str
             for k, v in s["outcomes"].items():
                 outcomes[k] = outcomes.get(k, 0) + v
         cells = [_format_mean_std([s[f"{m}_mean"] for s in summaries if f"{m}_mean" in s]) for m, _ in metrics]
+        wins, episodes = round(sum(s["success_mean"] * s["episodes"] for s in summaries)), sum(s["episodes"] for s in summaries)
+        low, high = wilson_interval(wins, episodes)
+        cells.append(f"{wins}/{episodes} [{100 * low:.0f}%, {100 * high:.0f}%]")
         train_s = _format_mean_std([s["train_seconds"] for s in seeds.values() if s.get("train_seconds")])
         rows.append([method, len(summaries), *cells, ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())), train_s])
     return format_table(header, rows)
@@ -187,7 +218,8 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
         for seed in range(args.seeds):
             run_dir = out / method / f"seed_{seed}"
             overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
-            config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
+            base = {**get_recipe(args.recipe).train, "task": args.task, "method": method, "data": str(data)}
+            config = load_config(args.config, overrides, base=base)
             print(f"== {method} seed {seed}: train ({config.steps} steps) -> {run_dir}")
             seconds = _train(run_dir, config)
             timing_file = run_dir / "train_seconds.json"
@@ -198,7 +230,7 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
                 print(f"   evaluate {name}: {args.episodes} episodes")
                 entry["eval"][name] = _evaluate(run_dir, name, args.episodes, args.workers, env_overrides=env_overrides)
             if args.robustness and method in ROBUSTNESS_METHODS:
-                for sweep, (_, points) in SWEEPS.items():
+                for sweep, (_, points) in sweeps_for(method).items():
                     for severity, spec in points:
                         print(f"   evaluate {sweep} {severity}: {spec} ({args.robustness_episodes} episodes)")
                         entry["eval"][f"{sweep}_{severity}"] = _evaluate(
@@ -236,7 +268,8 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
 def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict, figures: list[Path]) -> None:
     command = "sheafpolicy reproduce " + " ".join(args.argv)
     lines = [f"# {args.task}: {args.seeds} seeds x {args.episodes} episodes, {args.steps} training steps, "
-             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations)", "", f"    {command}", ""]
+             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations, recipe {args.recipe}, "
+             f"task options {_task_options(args)})", "", f"    {command}", ""]
     for name in conditions:
         lines += [f"## {name}", "", "```", _table(results, name), "```", ""]
     lines += ["figures: " + ", ".join(str(f.relative_to(out)) for f in figures), ""]
@@ -246,7 +279,7 @@ def _write_results(out: Path, args: argparse.Namespace, results: dict, condition
         for sweep, (xlabel, points) in SWEEPS.items():
             curves = {}
             for method, seeds in results.items():
-                if method not in ROBUSTNESS_METHODS:
+                if method not in ROBUSTNESS_METHODS or sweep not in sweeps_for(method):
                     continue
                 nominal = [_success_on_first(out / method / f"seed_{k}", "nominal", args.robustness_episodes) for k in seeds]
                 curve = [(0.0, sum(nominal) / len(nominal))]
@@ -274,8 +307,12 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"default: {' '.join(ALL_METHODS)} (the paper's five); also ncddp_proj, the authors' NCDDP")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per seed and condition")
-    parser.add_argument("--collect-episodes", type=int, default=200)
-    parser.add_argument("--steps", type=int, default=20000, help="training steps per run")
+    parser.add_argument("--recipe", default=PROTOCOL_RECIPE, choices=sorted(RECIPES),
+                        help=f"training recipe (sheafpolicy.train.recipes; default {PROTOCOL_RECIPE})")
+    parser.add_argument("--collect-episodes", type=int, default=None, help="default: the recipe's demonstrations")
+    parser.add_argument("--steps", type=int, default=None, help="training steps per run (default: the recipe's)")
+    parser.add_argument("--task-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="task option of the dataset and its evaluations (e.g. n_arms=4, con_view=local)")
     parser.add_argument("--obs-mode", default="state", choices=("state", "rgb", "both"))
     parser.add_argument("--config", default=None, help="a config file shared by every run")
     parser.add_argument("--workers", type=int, default=2)
@@ -288,6 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv
     args.out = args.out or f"runs/reproduce_{args.task}"
+    recipe = get_recipe(args.recipe)
+    args.collect_episodes = recipe.demos if args.collect_episodes is None else args.collect_episodes
+    args.steps = recipe.steps if args.steps is None else args.steps
     if args.robustness_episodes is None:
         args.robustness_episodes = args.episodes
     for name in ("seeds", "episodes", "robustness_episodes", "collect_episodes", "steps"):

@@ -16,7 +16,7 @@ from typing import Any
 from sheafpolicy.nn.normalizer import is_image_key
 from sheafpolicy.nn.schedulers import SCHEDULER_KINDS
 
-__all__ = ["PolicyConfig", "METHODS", "CONSENSUS_METHODS", "HEADS", "PRESETS"]
+__all__ = ["PolicyConfig", "METHODS", "CONSENSUS_METHODS", "MESSAGE_METHODS", "HEADS", "PRESETS"]
 
 #: ``cdp``: one centralized policy; ``nddp``: independent agents; ``ncddp``: consensus loss on the
 #: whole embedding; ``ncddp_proj``: the authors' NCDDP, L_nc (weight 0.01) on a learned linear
@@ -30,6 +30,9 @@ WHOLE_EMBEDDING_METHODS = ("cdp", "ncddp", "ncddp_proj")
 CONSENSUS_METHODS = ("ncddp", "ncddp_proj", "latenttom", "latenttom_sl")
 #: the methods with ToM predictors and a confidence predictor
 TOM_METHODS = ("latenttom", "latenttom_sl")
+#: the methods whose agents exchange messages at inference (sheaf-Laplacian consensus); the others
+#: act on their own observations alone, so message faults cannot touch them
+MESSAGE_METHODS = ("latenttom_sl",)
 MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
 #: learnable maps that L_nc can shrink to zero (docs/method.md, departure 6): refused for CONSENSUS_METHODS
 SHRINKABLE_MAPS = ("diagonal", "general")

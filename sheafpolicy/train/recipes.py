@@ -1,0 +1,55 @@
+"""Named training recipes: how many demonstrations, which task options, how many steps and which
+:class:`~sheafpolicy.train.config.TrainConfig` overrides a comparison uses.
+
+``reproduce`` trains with :data:`PROTOCOL_RECIPE` unless told otherwise, ``demo`` with
+:data:`DEMO_RECIPE`, and ``benchmarks/learning_curve.py`` measures any of them (docs/training.md
+says what each bought, with numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+__all__ = ["DEMO_RECIPE", "PROTOCOL_RECIPE", "RECIPES", "Recipe", "get_recipe"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """``demos`` expert episodes (collection seeds 0..) collected with task options ``env`` (they
+    also hold at evaluation, e.g. ``action_mode``), ``steps`` training steps, ``train``: TrainConfig
+    overrides, the ``policy`` section included."""
+
+    demos: int
+    steps: int
+    train: dict[str, Any]
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+_MLP_H16 = {"head": "mlp", "horizon": 16, "n_action_steps": 8, "mlp_width": 256, "mlp_blocks": 3}
+
+RECIPES: dict[str, Recipe] = {
+    # the old demo's network and lr, as in issue 10's check (two [32, 64] U-Nets, horizon 8)
+    "unet_h8": Recipe(120, 6000, {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50,
+                                  "policy": {"horizon": 8, "n_action_steps": 4, "down_dims": [32, 64]}}),
+    # the residual-MLP head (matmuls only), Diffusion Policy's Push-T window, more demonstrations
+    "mlp_h16": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)}),
+    # the same with absolute actions (commanded positions) instead of displacements
+    "mlp_h16_abs": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)},
+                          env={"action_mode": "absolute"}),
+    # twice the demonstrations and three times the steps: mlp_h16_abs had not flattened at 8000
+    "mlp_h16_abs_long": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500, "policy": dict(_MLP_H16)},
+                               env={"action_mode": "absolute"}),
+    # the demo's: mlp_h16_abs on a budget that fits make demo (< 10 minutes on 2 cores)
+    "mlp_h16_abs_demo": Recipe(300, 4000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)},
+                               env={"action_mode": "absolute"}),
+}
+PROTOCOL_RECIPE = "mlp_h16_abs_long"
+DEMO_RECIPE = "mlp_h16_abs_demo"
+
+
+def get_recipe(name: str) -> Recipe:
+    """The recipe called ``name``; an unknown name is a ValueError listing the known ones."""
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; recipes are {', '.join(sorted(RECIPES))}")
+    return RECIPES[name]
