@@ -25,6 +25,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from sheafpolicy.data.errors import USER_ERRORS, report
+from sheafpolicy.envs.properties import wilson_interval
 from sheafpolicy.evaluate.cli import summary_table
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, EvalJob, evaluate_jobs
@@ -32,8 +33,9 @@ from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_demo
 from sheafpolicy.evaluate.report import summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
-from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.config import TrainConfig, load_config
 from sheafpolicy.train.metrics import read_metrics
+from sheafpolicy.train.recipes import DEMO_RECIPE, get_recipe
 
 __all__ = ["DemoBudget", "main", "run_demo"]
 
@@ -45,24 +47,21 @@ DESCRIPTIONS = {
 }
 
 
-#: The network and action window of both methods (overrides of the ``small`` preset). Two U-Net
-#: levels on an 8-step horizon make a training step about twice as cheap as the preset's three
-#: levels on 16 steps, and re-planning every 4 control steps instead of 8 closes the loop often
-#: enough for the pushes to land (docs/results.md, the demo section).
-DEMO_POLICY = {"horizon": 8, "n_action_steps": 4, "down_dims": [32, 64]}
+#: the demo's recipe (sheafpolicy.train.recipes): its network, action window, action mode and lr;
+#: docs/training.md measures it beside the protocol's
+RECIPE = get_recipe(DEMO_RECIPE)
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoBudget:
-    """Sizes of the demo; the defaults took 2.6 minutes on an idle 2-core CPU (docs/results.md); other
-    jobs on the cores slow the training steps 2-4 times."""
+    """Sizes of the demo (defaults: :data:`RECIPE`'s demonstrations, steps and batch; docs/results.md
+    has the demo's run times); other jobs on the cores slow the training steps 2-4 times."""
 
-    collect_episodes: int = 120
-    train_steps: int = 1500
-    batch_size: int = 32
+    collect_episodes: int = RECIPE.demos
+    train_steps: int = RECIPE.steps
+    batch_size: int = RECIPE.train["batch_size"]
     eval_episodes: int = 20
     seed: int = 0
-    policy: dict = dataclasses.field(default_factory=lambda: dict(DEMO_POLICY))
 
     @classmethod
     def quick(cls) -> "DemoBudget":
@@ -70,12 +69,12 @@ class DemoBudget:
 
 
 def _train_config(method: str, data: Path, budget: DemoBudget) -> TrainConfig:
-    return TrainConfig(
-        task="pusht2", method=method, data=str(data), seed=budget.seed, steps=budget.train_steps,
-        batch_size=budget.batch_size, lr=1e-3, warmup_steps=min(50, budget.train_steps // 10),
-        log_every=max(1, min(10, budget.train_steps // 10)), checkpoint_every=budget.train_steps,
-        keep_checkpoints=1, progress=False, policy=dict(budget.policy),
-    )
+    return load_config(None, [], base={
+        **RECIPE.train, "task": "pusht2", "method": method, "data": str(data), "seed": budget.seed,
+        "steps": budget.train_steps, "batch_size": budget.batch_size,
+        "warmup_steps": min(RECIPE.train["warmup_steps"], budget.train_steps // 10),
+        "log_every": max(1, min(10, budget.train_steps // 10)), "checkpoint_every": budget.train_steps,
+        "keep_checkpoints": 1, "progress": False})
 
 
 def _train_child(config_dict: dict, out: str, resume: bool) -> None:
@@ -119,7 +118,7 @@ def _train_side_by_side(configs: dict[str, TrainConfig], out: Path) -> None:
 def _collect(path: Path, episodes: int, seed: int, workers: int) -> None:
     from sheafpolicy.data.collect import collect
 
-    collect("pusht2", episodes, path, workers=workers, seed=seed, resume=True, options={"obs_mode": "state"})
+    collect("pusht2", episodes, path, workers=workers, seed=seed, resume=True, options={"obs_mode": "state", **RECIPE.env})
 
 
 def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
@@ -175,16 +174,19 @@ def _print_report(out, budget, summaries, timings, figure, video, embeddings) ->
     print()
     print(summary_table(summaries))
     print()
-    window = ", ".join(f"{k} {v}" for k, v in budget.policy.items())
-    print(f"Budget: {budget.collect_episodes} demonstrations, {budget.train_steps} training steps per method "
-          f"(batch {budget.batch_size}; {window}), "
+    print(_comparison(summaries))
+    print()
+    policy = RECIPE.train["policy"]
+    window = ", ".join(f"{k} {v}" for k, v in policy.items())
+    options = ", ".join(f"{k} {v}" for k, v in RECIPE.env.items()) or "default task options"
+    print(f"Budget: recipe {DEMO_RECIPE} ({budget.collect_episodes} demonstrations, {options}; "
+          f"{budget.train_steps} training steps per method, batch {budget.batch_size}; {window}), "
           f"{budget.eval_episodes} evaluation episodes; {timings['total'] / 60:.1f} minutes in all "
           f"(collect {timings['collect']:.0f} s, train {timings['train']:.0f} s, evaluate {timings['evaluate']:.0f} s).")
     print("For scale: every episode starts with the block 10-16 cm from its goal, so a policy that has learned")
     print("nothing ends with a position error of about 0.13 m; the expert succeeds in every demonstration.")
-    print("A demo-sized budget: expect low and noisy success rates. Every method at this budget, 3 seeds x 50")
-    print("episodes each (`sheafpolicy reproduce --task pusht2`), measured NDDP at 17% and LatentToM at 14%:")
-    print("no difference between them. See docs/results.md.")
+    print("A demo-sized budget: the policies are far from their plateau (docs/training.md has the learning")
+    print("curves; `sheafpolicy reproduce --task pusht2` runs the protocol, docs/results.md has its results).")
     print()
     print(f"figure (training curves + success): {figure}")
     if video is not None:
@@ -192,6 +194,23 @@ def _print_report(out, budget, summaries, timings, figure, video, embeddings) ->
     print(f"consensus embeddings (latenttom):   {embeddings}  (PCA over episode 0, before/after SL)")
     for m in METHODS:
         print(f"{m + ' run':<36}{out / m}  (config.json, metrics.csv, checkpoints/, eval/episodes.csv)")
+
+
+def _comparison(summaries: dict[str, dict]) -> str:
+    """Each method's successes with a 95% Wilson interval, and whether the intervals can tell them apart."""
+    lines, intervals = [], {}
+    for method, summary in summaries.items():
+        wins, n = round(summary["success_mean"] * summary["episodes"]), summary["episodes"]
+        intervals[method] = wilson_interval(wins, n)
+        low, high = intervals[method]
+        lines.append(f"  {method:<11}{wins}/{n} successes, 95% interval [{100 * low:.0f}%, {100 * high:.0f}%]")
+    (a, (a_low, a_high)), (b, (b_low, b_high)) = intervals.items()
+    if a_low > b_high or b_low > a_high:
+        ahead = a if a_low > b_high else b
+        lines.append(f"The intervals do not overlap: {ahead} is ahead on these start states.")
+    else:
+        lines.append("The intervals overlap: these episodes cannot tell the two methods apart.")
+    return "\n".join(["Success on the same unseen start states:", *lines])
 
 
 def main(argv: list[str] | None = None) -> int:
