@@ -155,3 +155,19 @@ def test_spaces_are_available_before_reset():
     assert env.agents == [] and env.observation_space("arm1")["con/state"].shape == (12,)
     with pytest.raises(ValueError, match="unknown agent"):
         env.action_space("arm2")
+
+
+def test_pusht2_goal_object_view_holds_the_world_views_information():
+    """``object_view="goal"``: the T's offset to the goal and its yaw error, in the same 12 numbers."""
+    world, goal = make("pusht2"), make("pusht2", object_view="goal")
+    for seed in (0, 1, 2):
+        w, g = world.reset(seed=seed)[0]["arm0"]["con/state"], goal.reset(seed=seed)[0]["arm0"]["con/state"]
+        assert w.shape == g.shape == (12,) and np.allclose(w[4:], g[4:])  # goal, initial yaw and tips as before
+        assert np.allclose(g[0:2], w[4:6] - w[0:2], atol=1e-6)  # goal - position
+        error = np.arctan2(w[3], w[2]) - np.arctan2(w[7], w[6])
+        assert np.allclose(g[2:4], [np.cos(error), np.sin(error)], atol=1e-6)
+        step = {a: world.hold_action(a) for a in world.agents}
+        w1, g1 = world.step(step)[0]["arm0"]["con/state"], goal.step(step)[0]["arm0"]["con/state"]
+        assert np.allclose(g1[0:2], w1[4:6] - w1[0:2], atol=1e-6)
+    with pytest.raises(ValueError, match=r"object_view must be one of \('world', 'goal'\), got 'arm'"):
+        make("pusht2", object_view="arm")

@@ -45,6 +45,8 @@ YAW_SPREAD = np.deg2rad(25.0)
 AWAY_FROM_ARMS = np.array([0.0, 1.0])
 T_GROUP = 2
 #: the arms' tip servos: soft enough that friction and the push point decide how the T turns
+#: how con/state shows the T (``object_view``): in the world, or relative to its goal pose
+OBJECT_VIEWS = ("world", "goal")
 PUSHER = TipServo(kp_xy=40.0, kv_xy=4.0, force_xy=4.5)
 
 
@@ -122,16 +124,19 @@ class PushT2Env(MultiArmEnv):
     COMMAND_HIGH = np.array([0.45, 0.45, TIP_HEIGHT, -np.pi / 2])
 
     def __init__(self, friction: str = "symmetric", friction_left: float = 0.3, friction_right: float = 0.8,
-                 friction_nominal: float = 0.5, t_mass: float = 1.0, **kwargs):
+                 friction_nominal: float = 0.5, t_mass: float = 1.0, object_view: str = "world", **kwargs):
         if friction not in ("symmetric", "asymmetric"):
             raise ValueError(f"friction must be 'symmetric' or 'asymmetric', got {friction!r}")
         fl, fr, fn = (check_option(nm, v, low=T_FRICTION, high=5.0) for nm, v in (
             ("friction_left", friction_left), ("friction_right", friction_right), ("friction_nominal", friction_nominal)))
         self.t_mass = check_option("t_mass", t_mass, low=0.0, low_open=True, high=20.0)
+        if object_view not in OBJECT_VIEWS:
+            raise ValueError(f"object_view must be one of {OBJECT_VIEWS}, got {object_view!r}")
+        self.object_view = object_view
         self.friction = friction
         self.mu = (fl, fr) if friction == "asymmetric" else (fn, fn)
         self.task_options = dict(friction=friction, friction_left=fl, friction_right=fr, friction_nominal=fn,
-                                 t_mass=self.t_mass)
+                                 t_mass=self.t_mass, object_view=object_view)
         kwargs.setdefault("n_arms", 2)
         if kwargs["n_arms"] != 2:
             raise ValueError(f"pusht2 has exactly 2 arms, got n_arms={kwargs['n_arms']}")
@@ -177,10 +182,20 @@ class PushT2Env(MultiArmEnv):
         return [Field("point2", tip), Field("vector2", self.targets[arm][:2] - tip)]
 
     def con_fields(self) -> list[Field]:
-        """What a camera over the table sees: the T, the goal, the initial yaw and both tips."""
+        """What a camera over the table sees: the T, the goal, the initial yaw and both tips.
+
+        ``object_view="world"``: the T's position and yaw; ``"goal"``: its offset to the goal
+        (``goal - pos``, a vector) and its yaw error (``yaw - yaw0`` as ``(cos, sin)``, the same in
+        every frame). Both hold the same information in the same 12 numbers.
+        """
         pos, yaw = self.t_pose()
         tips = self.scene.tips()
-        return [Field("point2", pos), Field("yaw", yaw), Field("point2", self.goal), Field("yaw", self.yaw0),
+        if self.object_view == "world":
+            t_fields = [Field("point2", pos), Field("yaw", yaw)]
+        else:
+            error = wrap_angle(yaw - self.yaw0)
+            t_fields = [Field("vector2", self.goal - pos), Field("scalar", np.array([np.cos(error), np.sin(error)]))]
+        return [*t_fields, Field("point2", self.goal), Field("yaw", self.yaw0),
                 *(Field("point2", tips[i, :2]) for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------

@@ -40,6 +40,10 @@ RECIPES: dict[str, Recipe] = {
     # twice the demonstrations and three times the steps: mlp_h16_abs had not flattened at 8000
     "mlp_h16_abs_long": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500, "policy": dict(_MLP_H16)},
                                env={"action_mode": "absolute"}),
+    # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
+    "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
+                                           "policy": dict(_MLP_H16)},
+                               env={"action_mode": "absolute", "object_view": "goal"}),
     # the demo's: mlp_h16_abs on a budget that fits make demo (< 10 minutes on 2 cores)
     "mlp_h16_abs_demo": Recipe(300, 4000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)},
                                env={"action_mode": "absolute"}),
