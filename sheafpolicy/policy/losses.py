@@ -89,11 +89,12 @@ def confidence_targets(errors: Tensor, sources: Tensor, num_agents: int) -> Tens
     """
     errors = errors.detach()
     total = errors.new_zeros(errors.shape[0], num_agents).index_add_(1, sources, errors)
-    count = torch.bincount(sources, minlength=num_agents).to(errors)
+    count = errors.new_zeros(num_agents).index_add_(0, sources, errors.new_ones(sources.shape))
     mean_error = total / count.clamp_min(1)
-    scale = mean_error[:, count > 0].mean() + 1e-8
+    has = count > 0  # masks, not boolean indexing: no shape depends on the data (no device sync)
+    scale = (mean_error * has).sum() / (has.sum() * errors.shape[0]).clamp_min(1) + 1e-8
     q = scale / (scale + mean_error)
-    return torch.where(count > 0, q, torch.full_like(q, 0.5))
+    return torch.where(has, q, torch.full_like(q, 0.5))
 
 
 def binary_entropy(c: Tensor) -> Tensor:

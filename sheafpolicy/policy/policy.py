@@ -121,9 +121,11 @@ class LatentToMPolicy(nn.Module):
             else None
         )
         self.register_buffer("pairs", self.graph.edge_index.clone(), persistent=False)  # [2, P]: u -> v
+        # the same pairs as Python ints: reading them never waits on (or needs data from) the device
+        self.pair_list: tuple[tuple[int, int], ...] = tuple((int(u), int(v)) for u, v in self.graph.edge_index.T.tolist())
         self.tom: nn.Module | None = None
         if self.uses_tom:
-            pairs = self.pairs.T.tolist()
+            pairs = self.pair_list
             if cfg.tom_predictor == "per_edge":
                 self.tom = ModuleStack([tom_predictor(self.con_dims[u], cfg.tom_hidden, self.ego_dims[v]) for u, v in pairs])
             else:
@@ -206,7 +208,7 @@ class LatentToMPolicy(nn.Module):
 
     def predict_neighbour_ego(self, h_con: Sequence[Tensor]) -> list[Tensor]:
         r""":math:`\psi_{u\to v}(h_u^{con})` for every directed pair of ``self.pairs``: ``[B, d_ego_v]`` each."""
-        pairs = self.pairs.T.tolist()
+        pairs = self.pair_list
         if isinstance(self.tom, SharedToMPredictor):
             return [self.tom(h_con[u], u, v) for u, v in pairs]
         return self.tom([(h_con[u],) for u, _ in pairs], self.cfg.batched_agents)
@@ -250,7 +252,7 @@ class LatentToMPolicy(nn.Module):
             out["nc"] = losses.consensus_loss(self.sheaf, h_con)
             total = total + c.nc_weight * out["nc"]
         if self.uses_tom:
-            errors = losses.tom_errors(self.predict_neighbour_ego(h_con), [h_ego[v] for v in self.pairs[1].tolist()])
+            errors = losses.tom_errors(self.predict_neighbour_ego(h_con), [h_ego[v] for _, v in self.pair_list])
             out["tom"] = losses.tom_loss(errors)
             logits = self.confidence_logits(h_con)
             targets_c = losses.confidence_targets(errors, self.pairs[0], c.num_agents)
@@ -277,7 +279,7 @@ class LatentToMPolicy(nn.Module):
             x = self.sheaf.diffuse(self.sheaf.pack(list(h_con)), c.sl_steps, c.sl_eta, weights=weights)
             return self.sheaf.unpack(x)
         h = list(h_con)
-        pairs = [tuple(p) for p in self.pairs.T.tolist()]
+        pairs = self.pair_list
         for r in range(c.sl_steps):
             sent = {(u, v): h[u] for u, v in pairs}
             delivered = message_hook(r, dict(sent))

@@ -34,14 +34,16 @@ def block_coo(
     """Sparse matrix from ``K`` padded blocks ``[K, R, C]`` placed at the given offsets.
 
     ``row_mask [K, R]`` / ``col_mask [K, C]`` mark which padded rows / columns exist.
-    Duplicate positions are summed (``coalesce``).
+    Duplicate positions are summed (``coalesce``). The indices are computed where the offsets
+    live (the layout's CPU tensors); the matrix lives on the blocks' device.
     """
     k, r, c = blocks.shape
     rows = row_offsets[:, None, None] + torch.arange(r)[None, :, None]
     cols = col_offsets[:, None, None] + torch.arange(c)[None, None, :]
     keep = row_mask[:, :, None] & col_mask[:, None, :]
-    index = torch.stack([rows.expand(k, r, c)[keep], cols.expand(k, r, c)[keep]])
-    return torch.sparse_coo_tensor(index, blocks[keep], shape, check_invariants=False).coalesce()
+    index = torch.stack([rows.expand(k, r, c)[keep], cols.expand(k, r, c)[keep]]).to(blocks.device)
+    values = blocks[keep.to(blocks.device)]
+    return torch.sparse_coo_tensor(index, values, shape, check_invariants=False).coalesce()
 
 
 def _maps_or_eye(maps: Tensor | None, layout: StalkLayout, num_edges: int, like: Tensor) -> Tensor:
@@ -56,6 +58,7 @@ def coboundary_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor) ->
     """``δ`` as a sparse ``[sum d_e, sum d_u]`` matrix."""
     f_u, f_v = _maps_or_eye(maps, layout, edges.shape[1], like)
     blocks = torch.cat([-f_u, f_v])
+    edges = edges.cpu()  # index arithmetic with the layout's (CPU) offsets and masks
     nodes = torch.cat([edges[0], edges[1]])
     edge_ids = torch.arange(edges.shape[1]).repeat(2)
     return block_coo(
@@ -126,6 +129,7 @@ def laplacian_matrix(layout: StalkLayout, edges: Tensor, maps, like: Tensor, nor
         off = root[edges[0]] @ off @ root[edges[1]]
         diag = root @ diag @ root
     blocks = torch.cat([diag, off, off.transpose(-1, -2)])
+    edges = edges.cpu()  # index arithmetic with the layout's (CPU) offsets and masks
     rows = torch.cat([torch.arange(n), edges[0], edges[1]])
     cols = torch.cat([torch.arange(n), edges[1], edges[0]])
     return block_coo(

@@ -60,7 +60,8 @@ def degree_blocks(edges: Tensor, maps: Tensor | None, num_nodes: int, dim: int, 
     r"""Diagonal blocks of ``L``: :math:`D_w = \sum_{e \ni w} F_{w \trianglelefteq e}^\top F_{w \trianglelefteq e}`, ``[N, D, D]``."""
     if maps is None:
         eye = torch.eye(dim, dtype=like.dtype, device=like.device)
-        degree = torch.bincount(edges.reshape(-1), minlength=num_nodes).to(like.dtype)
+        flat = edges.reshape(-1)  # index_add, not bincount: runs on every device, meta included
+        degree = like.new_zeros(num_nodes).index_add(0, flat, like.new_ones(flat.shape))
         return degree[:, None, None] * eye
     grams = maps.transpose(-1, -2) @ maps  # [2, E, D, D]
     return like.new_zeros(num_nodes, dim, dim).index_add(0, edges.reshape(-1), grams.flatten(0, 1))

@@ -203,20 +203,22 @@ class CellularSheaf(nn.Module):
     @torch.no_grad()
     def lambda_max(self, iterations: int = 1000, tol: float = 1e-10) -> float:
         """Largest eigenvalue of ``L``: a dense eigensolve for small sheaves, power iteration above
-        ``DENSE_SPECTRUM_LIMIT`` coordinates (an estimate from below)."""
+        ``DENSE_SPECTRUM_LIMIT`` coordinates (an estimate from below). Computed on the CPU whatever
+        the sheaf's device (a float64 eigensolve, which MPS lacks; one number comes back anyway)."""
         if self.num_edges == 0:
             return 0.0
+        maps, edges, anchor = self.maps(), self.edges.cpu(), self._dtype_anchor().cpu()
+        maps = None if maps is None else maps.cpu()
         if self.layout.node_total <= DENSE_SPECTRUM_LIMIT:
-            dense = self.laplacian_matrix().to_dense().double()
+            dense = matrices.laplacian_matrix(self.layout, edges, maps, anchor).to_dense().double()
             return float(torch.linalg.eigvalsh(dense)[-1])
-        anchor = self._dtype_anchor()
         generator = torch.Generator(device="cpu").manual_seed(0)
         v = torch.randn(self.num_nodes, self.layout.max_node_dim, generator=generator).to(anchor)
         v = v * self.layout.node_mask.to(v)
-        maps, estimate = self.maps(), 0.0
+        estimate = 0.0
         for _ in range(iterations):
             v = v / v.norm()
-            lv = operators.laplacian(v, self.edges, maps)
+            lv = operators.laplacian(v, edges, maps)
             new = float((v * lv).sum())
             v = lv
             if abs(new - estimate) <= tol * max(abs(new), 1.0):
