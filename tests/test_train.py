@@ -123,7 +123,7 @@ def test_loss_goes_down_and_lr_follows_warmup(tmp_path):
     lrs = [r["lr"] for r in read_metrics(tmp_path / "metrics.csv")]
     assert lrs[0] == 0.0 and lrs[5] == pytest.approx(3e-2) and lrs[-1] < 1e-3
     saved = json.loads((tmp_path / "config.json").read_text())
-    assert TrainConfig.from_dict(saved) == config
+    assert TrainConfig.from_dict(saved) == config.replace(device="cpu")  # the device "auto" resolved to
 
 
 def test_periodic_evaluation_sees_the_ema_weights_and_leaves_training_unchanged(tmp_path):

@@ -8,9 +8,10 @@ sampling calls ``set_timesteps(n)`` then ``step(eps_hat, k, x_k).prev_sample`` f
 
 from __future__ import annotations
 
+import torch
 from diffusers import DDIMScheduler, DDPMScheduler
 
-__all__ = ["make_noise_scheduler", "sample_with_scheduler", "SCHEDULER_KINDS"]
+__all__ = ["make_noise_scheduler", "move_scheduler", "sample_with_scheduler", "SCHEDULER_KINDS"]
 
 SCHEDULER_KINDS = ("ddpm", "ddim")
 
@@ -36,6 +37,15 @@ def make_noise_scheduler(
     if kind == "ddim":
         return DDIMScheduler(set_alpha_to_one=True, steps_offset=0, **common)
     raise ValueError(f"unknown scheduler kind {kind!r}; expected one of {SCHEDULER_KINDS}")
+
+
+def move_scheduler(scheduler, device: torch.device | str) -> None:
+    """Move every tensor a scheduler holds (``alphas_cumprod``, ``betas``, ...; they are not module
+    buffers) to ``device``, in place. A module holding schedulers calls it from its ``_apply``, so
+    that ``module.to(device)`` carries them."""
+    for name, value in vars(scheduler).items():
+        if isinstance(value, torch.Tensor):
+            setattr(scheduler, name, value.to(device))
 
 
 def sample_with_scheduler(scheduler, denoise, x, num_inference_steps: int, generator=None):

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from sheafpolicy.nn.schedulers import make_noise_scheduler, sample_with_scheduler
+from sheafpolicy.nn.schedulers import make_noise_scheduler, move_scheduler, sample_with_scheduler
 from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.policy.config import PolicyConfig
 from sheafpolicy.policy.consensus import local_consensus_step
@@ -56,7 +56,7 @@ class AgentPolicy(nn.Module):
         tom, shared, trunk, head = None, None, None, None
         if policy.uses_tom:
             if isinstance(policy.tom, ModuleStack):
-                tom = {v: policy.tom.member(p) for p, (u, v) in enumerate(policy.pairs.T.tolist()) if u == index}
+                tom = {v: policy.tom.member(p) for p, (u, v) in enumerate(policy.pair_list) if u == index}
             else:
                 shared = copy.deepcopy(policy.tom)
             trunk = copy.deepcopy(policy.confidence_trunks[str(policy.con_dims[index])])
@@ -71,6 +71,13 @@ class AgentPolicy(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.normalizer.fitted.device
+
+    def _apply(self, fn, recurse: bool = True):
+        """``to`` / ``cuda`` / ``cpu`` / ``half`` also carry the noise schedulers' tensors (to the new device)."""
+        super()._apply(fn, recurse)
+        for scheduler in (self.scheduler,):
+            move_scheduler(scheduler, self.device)
+        return self
 
     def encode(self, obs: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
         """``obs {subkey: [B, n_obs_steps, ...]}`` -> ``(h_ego [B, d_ego], h_con [B, d_con])`` (``h_ego`` is

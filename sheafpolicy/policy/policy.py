@@ -47,7 +47,7 @@ from torch import Tensor, nn
 from sheafpolicy.graph import AgentGraph
 from sheafpolicy.nn.encoders import ObservationEncoder
 from sheafpolicy.nn.normalizer import Normalizer, is_image_key
-from sheafpolicy.nn.schedulers import make_noise_scheduler, sample_with_scheduler
+from sheafpolicy.nn.schedulers import make_noise_scheduler, move_scheduler, sample_with_scheduler
 from sheafpolicy.nn.stacking import ModuleStack
 from sheafpolicy.nn.unet import ConditionalUnet1D
 from sheafpolicy.policy import losses
@@ -149,6 +149,13 @@ class LatentToMPolicy(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.normalizer.fitted.device
+
+    def _apply(self, fn, recurse: bool = True):
+        """``to`` / ``cuda`` / ``cpu`` / ``half`` also carry the noise schedulers' tensors (to the new device)."""
+        super()._apply(fn, recurse)
+        for scheduler in (self.train_scheduler, self.sample_scheduler):
+            move_scheduler(scheduler, self.device)
+        return self
 
     @property
     def num_members(self) -> int:

@@ -27,6 +27,7 @@ from typing import Any, Literal
 import yaml
 
 from sheafpolicy.policy.config import METHODS, PolicyConfig
+from sheafpolicy.train.device import check_device_name
 
 __all__ = [
     "TrainConfig",
@@ -105,9 +106,18 @@ class TrainConfig:
     eval_every: int = 0
     eval_episodes: int = 5
     keep_checkpoints: int = 2
-    num_workers: int = 0
+    # DataLoader worker processes for image datasets (low-dim ones sit on the device and need none);
+    # None: 0 on the CPU (the workers would take the training's cores), min(4, cores - 1) on a GPU.
+    num_workers: int | None = None
     torch_threads: int = 1
     progress: bool = True
+    # Where and how the run computes (docs/training.md, "Devices and precision"): auto, cpu, cuda,
+    # cuda:K or mps; auto is CUDA when present (cuda:<LOCAL_RANK> under torchrun), else the CPU.
+    # config.json records the device the run used. bf16 / fp16: autocast (fp16 with a GradScaler).
+    # compile: torch.compile of the per-agent stacks (encoders, U-Nets, predictors).
+    device: str = "auto"
+    precision: Literal["fp32", "bf16", "fp16"] = "fp32"
+    compile: bool = False
     # The policy network: a PolicyConfig preset ("small" trains on a 2-core CPU, "paper" is the
     # authors' size) and overrides of its fields (checked against PolicyConfig).
     policy_preset: str = "small"
@@ -119,9 +129,12 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints", "torch_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "num_workers", "seed", "eval_every"):
+        for name in ("warmup_steps", "seed", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config: {name} must be >= 0, got {getattr(self, name)}")
+        if self.num_workers is not None and self.num_workers < 0:
+            raise ValueError(f"config: num_workers must be >= 0 or none (automatic), got {self.num_workers}")
+        check_device_name(self.device, where="config: device")
         # every float finite and in range (a NaN fails every comparison, so each test is written to pass only in range)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"config: lr must be a positive finite number, got {self.lr}")
