@@ -1,6 +1,6 @@
 """``sheafpolicy eval``: seeded rollouts of a trained run, with optional faults and videos.
 
-    sheafpolicy eval --ckpt runs/lt --episodes 50 [--faults "arm0=freeze:20:15;arm1=drop:0.5"] [--video]
+    sheafpolicy eval --ckpt runs/lt --episodes 50 [--faults "arm0=freeze:20:15;arm1=drop:0.5"] [--video] [--device cuda]
 
 Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summary.json`` and,
 with ``--video``, MP4s to ``RUN_DIR/eval/<settings>/`` (or ``--out``), and prints a summary
@@ -30,6 +30,7 @@ from sheafpolicy.evaluate.faults import inactive_faults, parse_faults
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, load_state
 from sheafpolicy.train.config import load_yaml
+from sheafpolicy.train.device import resolve_device
 
 __all__ = ["main", "summary_table"]
 
@@ -45,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/eval/<faults>)")
     parser.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
+    parser.add_argument("--device", default="auto",
+                        help="where the policy runs: auto (CUDA when present, else CPU), cpu, cuda, cuda:K or mps; "
+                             "the simulator runs on the CPU")
     parser.add_argument("--embeddings", action="store_true",
                         help="also plot the agents' consensus embeddings over episode 0 (PCA, before/after SL)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
@@ -120,7 +124,7 @@ def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path
     from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
     from sheafpolicy.evaluate.loading import load_run
 
-    policy, env, _ = load_run(args.ckpt, use_ema=not args.no_ema, env_overrides=env_options)
+    policy, env, _ = load_run(args.ckpt, use_ema=not args.no_ema, env_overrides=env_options, device=args.device)
     before, after = consensus_embeddings(policy, env, args.seed)
     return plot_consensus_pca(before, after, policy.cfg.agents, path, title=policy.cfg.method)
 
@@ -150,13 +154,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
         env_options = parse_env_options(args.env_option)
+        resolve_device(args.device)
         settings = _settings(args, env_options)
         out = Path(args.out) if args.out else default_output(args)
         prepare_output(out, settings)
         rows = evaluate_checkpoint(
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
-            env_overrides=env_options,
+            env_overrides=env_options, device=args.device,
         )
         summary = summarize(rows)
         write_csv(rows, out / "episodes.csv")

@@ -49,9 +49,9 @@ def consensus_embeddings(policy: Any, env: Any, seed: int) -> tuple[np.ndarray, 
     before, after = [], []
     for obs in recorder.observations:
         h_con = [m.encode(obs[m.name])[1] for m in members]
-        before.append(torch.cat(h_con).numpy())
+        before.append(torch.cat(h_con).cpu().numpy())
         if policy.sheaf is not None:
-            after.append(torch.cat(policy.exchange(h_con)).numpy())
+            after.append(torch.cat(policy.exchange(h_con)).cpu().numpy())
     return np.stack(before), (np.stack(after) if after else None)
 
 

@@ -20,6 +20,7 @@ from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.rollout import run_episode
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
+from sheafpolicy.train.device import resolve_device
 
 __all__ = ["EVAL_SEED", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy"]
 
@@ -69,6 +70,7 @@ class EvalJob:
     n_videos: int = 1
     use_ema: bool = True
     env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
+    device: str = "auto"  # where the policy runs (auto: CUDA when present); the simulator stays on the CPU
 
     @classmethod
     def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
@@ -79,14 +81,15 @@ class EvalJob:
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process: (checkpoint, use_ema, env_overrides) -> (policy, env), loaded on first use.
+#: per process: (checkpoint, use_ema, env_overrides, device) -> (policy, env), loaded on first use.
 _LOADED: dict[tuple, tuple[Any, Any]] = {}
 
 
 def _loaded(job: EvalJob) -> tuple[Any, Any]:
-    key = (job.checkpoint, job.use_ema, job.env_overrides)
+    key = (job.checkpoint, job.use_ema, job.env_overrides, job.device)
     if key not in _LOADED:
-        policy, env, _ = load_run(job.checkpoint, use_ema=job.use_ema, env_overrides=dict(job.env_overrides))
+        policy, env, _ = load_run(job.checkpoint, use_ema=job.use_ema, env_overrides=dict(job.env_overrides),
+                                  device=job.device)
         _LOADED[key] = (policy.eval(), env)
     return _LOADED[key]
 
@@ -105,10 +108,12 @@ def _worker_init() -> None:
 def evaluate_jobs(jobs: dict[str, EvalJob], workers: int = 1, progress: bool = True) -> dict[str, list[dict[str, Any]]]:
     """Run every job's episodes (over ``workers`` spawned processes when > 1); rows per job name.
 
-    Fault specs are checked against each checkpoint's agents before any episode runs.
+    Fault specs are checked against each checkpoint's agents, and devices against the machine,
+    before any episode runs.
     """
     tasks = []
     for name, job in jobs.items():
+        resolve_device(job.device)
         agents = load_checkpoint(latest_checkpoint(job.checkpoint))[1]["policy_config"]["agents"]
         faults = parse_faults(job.faults_spec, agents)
         tasks += [(name, job, k, faults) for k in range(job.episodes)]

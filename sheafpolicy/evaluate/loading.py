@@ -15,10 +15,11 @@ def make_env_for(meta: dict[str, Any], **overrides: Any):
     return make(meta["task"], **{**meta.get("options", {}), **overrides})
 
 
-def load_run(path: str | Path, use_ema: bool = True, env_overrides: dict[str, Any] | None = None):
-    """Load the newest checkpoint of a run (or a checkpoint directory) and make its env."""
+def load_run(path: str | Path, use_ema: bool = True, env_overrides: dict[str, Any] | None = None, device: str = "cpu"):
+    """Load the newest checkpoint of a run (or a checkpoint directory) onto ``device`` and make its env
+    (the simulator runs on the CPU whatever the policy's device)."""
     from sheafpolicy.train.build import load_policy
 
-    policy, state = load_policy(path, use_ema=use_ema)
+    policy, state = load_policy(path, use_ema=use_ema, device=device)
     env = make_env_for(state["dataset_meta"], **(env_overrides or {}))
     return policy, env, state

@@ -15,6 +15,9 @@ status 2 and one line naming the problem (so do a busy or unwritable ``--out``, 
 in ``--out`` and a non-finite loss). SIGINT / SIGTERM finish the step, write a checkpoint and
 exit with 130 / 143.
 
+Under ``torchrun --nproc-per-node K -m sheafpolicy train ...`` every process trains its share of
+the global batch and rank 0 alone evaluates, writes and prints.
+
 The flags, the config and the run itself are ``sheafpolicy.train.cli`` (the train layer may not
 import evaluation); this module only adds the rollouts.
 """
@@ -31,6 +34,7 @@ from sheafpolicy.evaluate.report import summarize
 from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.train.cli import parser, prepare_run, train_run
 from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.distributed import Distributed, leave
 from sheafpolicy.train.trainer import TrainingInterrupted
 
 __all__ = ["PERIODIC_EVAL_SEED", "RolloutEvaluation", "main"]
@@ -76,9 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     command.description = __doc__
     args = command.parse_args(sys.argv[1:] if argv is None else argv)
     evaluation = None
+    main_process = Distributed.from_env().is_main  # under torchrun, rank 0 evaluates and reports
     try:
         config = prepare_run(args)
-        if config.eval_every > 0:
+        if config.eval_every > 0 and main_process:
             evaluation = RolloutEvaluation(_dataset_meta(config), config.eval_episodes)
         summary = train_run(config, args.out, resume=args.resume, on_evaluate=evaluation)
     except USER_ERRORS as exc:
@@ -89,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if evaluation is not None:
             evaluation.close()
+        leave()  # the torchrun process group, if this process joined one
+    if not main_process:
+        return 0
     out = Path(args.out)
     print(f"trained {config.method} on {config.task}: {summary['steps_run']} steps in {summary['seconds']:.0f} s"
           + (f", final loss {summary['final_loss']:.4f}" if summary["final_loss"] is not None else ""))

@@ -15,10 +15,13 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from sheafpolicy.graph import AgentGraph
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
 from sheafpolicy.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, require_state
 from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.device import resolve_device
 
 __all__ = [
     "TASK_FIELDS",
@@ -99,11 +102,13 @@ def missing_ema(directory: Path, state: dict[str, Any]) -> CheckpointError:
     return CheckpointError(f"checkpoint {directory} has no EMA weights ({why}); pass --no-ema (use_ema=False) for its raw weights")
 
 
-def load_policy(path: str | Path, use_ema: bool = True) -> tuple[LatentToMPolicy, dict[str, Any]]:
+def load_policy(path: str | Path, use_ema: bool = True, device: str | torch.device = "cpu") -> tuple[LatentToMPolicy, dict[str, Any]]:
     """Rebuild the policy of a run directory (newest checkpoint) or checkpoint directory.
 
     use_ema: load the EMA weights (what evaluation should use); a checkpoint without them is an
     error naming ``use_ema=False`` (``--no-ema``), never a silent fall-back to the raw weights.
+    device: where the policy goes (a name of :func:`~sheafpolicy.train.device.resolve_device` or a
+    ``torch.device``); the weights are read onto the CPU first, so any checkpoint loads on any device.
     Returns ``(policy in eval mode, checkpoint state)``.
     """
     directory = latest_checkpoint(path)
@@ -126,4 +131,4 @@ def load_policy(path: str | Path, use_ema: bool = True) -> tuple[LatentToMPolicy
         policy.load_state_dict(weights, strict=True)
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint {directory}: its weights do not fit its policy_config: {str(exc).splitlines()[0]}") from None
-    return policy.eval(), state
+    return policy.to(device if isinstance(device, torch.device) else resolve_device(device)).eval(), state

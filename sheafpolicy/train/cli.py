@@ -6,6 +6,11 @@ periodic evaluation rollouts (``eval_every=N``) that this layer may not import.
     sheafpolicy train --task pusht2 --method latenttom --data data/pusht2.zarr --out runs/lt \\
         [--config cfg.yaml] [steps=2000 batch_size=32 policy.horizon=16 ...] [--resume]
 
+Several GPUs (or processes): ``torchrun --nproc-per-node K -m sheafpolicy train ...`` with the
+same flags; ``batch_size`` is the global batch (each process takes ``batch_size / K``) and only
+rank 0 writes. ``device=cuda|cpu|...``, ``precision=bf16`` and ``compile=true`` pick where and how
+the run computes (docs/training.md).
+
 The run directory gets ``config.json`` (the full config), ``metrics.csv``, ``eval_metrics.csv``
 (with ``eval_every``) and ``checkpoints/step_*/``. ``--resume`` continues from the newest
 checkpoint with the saved config (only ``progress``, ``num_workers``, ``log_every``,
@@ -77,6 +82,7 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
         raise FileNotFoundError(f"dataset not found: {data} (write one with `sheafpolicy collect`)")
     from sheafpolicy.data import SequenceDataset
     from sheafpolicy.train.build import build_policy, policy_window, resolve_config
+    from sheafpolicy.train.distributed import Distributed
     from sheafpolicy.train.trainer import Trainer, seed_everything
 
     dataset = SequenceDataset(str(data), **policy_window(config))
@@ -84,7 +90,8 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
     if meta.get("task") != config.task:
         raise ValueError(f"the dataset {data} holds task {meta.get('task')!r}, not --task {config.task!r}")
     config = resolve_config(config, meta)
-    _warn_about_windows(config, dataset)
+    if Distributed.from_env().is_main:  # under torchrun, once
+        _warn_about_windows(config, dataset)
     seed_everything(config.seed)
     policy = build_policy(config, meta)
     policy.fit_normalizer(dataset.normalizer_data())

@@ -4,8 +4,8 @@
 
 torchrun gives every process ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK`` and the rendezvous address;
 :meth:`Distributed.from_env` reads them (a plain ``python -m sheafpolicy`` is rank 0 of 1). The
-trainer joins the process group (``nccl`` on CUDA, ``gloo`` on the CPU; one torchrun may start
-it beforehand, then it is reused), wraps the policy in ``DistributedDataParallel`` (gradients
+trainer joins the process group (``nccl`` on CUDA, ``gloo`` on the CPU; a script may join it
+beforehand, then it is reused) and keeps it for the process (``leave()`` ends it), wraps the policy in ``DistributedDataParallel`` (gradients
 all-reduced: every rank ends each step with the mean gradient of the global batch) and lets
 only rank 0 write. The helpers here carry the little else the ranks must agree on: the start-up
 verdict (:meth:`Distributed.from_main`, so that an error on rank 0 stops every rank instead of
@@ -15,12 +15,11 @@ for the checkpoint. Values travel as JSON in uint8 tensors (nothing is pickled).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import datetime
 import json
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numpy as np
@@ -29,7 +28,7 @@ import torch.distributed as dist
 
 from sheafpolicy.data.errors import USER_ERRORS
 
-__all__ = ["Distributed", "PROCESS_GROUP_TIMEOUT", "rank_seed"]
+__all__ = ["Distributed", "PROCESS_GROUP_TIMEOUT", "leave", "rank_seed"]
 
 T = TypeVar("T")
 
@@ -41,6 +40,12 @@ def rank_seed(seed: int, rank: int) -> int:
     """The global-RNG seed of ``rank``: ``seed`` itself on rank 0 (a 1-process torchrun run is the
     plain run), an independent stream on the others (their training noise must differ)."""
     return seed if rank == 0 else int(np.random.SeedSequence([seed, rank]).generate_state(1, np.uint64)[0])
+
+
+def leave() -> None:
+    """Leave the process group this process joined, if any (at the end of a torchrun job)."""
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
 
 
 def _exception_from(names: list[str], message: str) -> BaseException:
@@ -78,26 +83,22 @@ class Distributed:
         """Rank 0: the process that writes metrics, checkpoints, evaluations and the config."""
         return self.rank == 0
 
-    @contextlib.contextmanager
-    def joined(self, device: torch.device) -> Iterator[None]:
-        """The process group for the block: joined here (and left after) unless the caller joined it."""
+    def join(self, device: torch.device) -> None:
+        """Join the process group (``nccl`` for CUDA, ``gloo`` otherwise) unless this process already has.
+
+        The group stays for the rest of the process (torch cannot join one twice in a torchrun job),
+        so that several trainings in one script share it; :func:`leave` ends it (the CLI does).
+        """
         if not self.enabled:
-            yield
             return
         self.device = device if device.type == "cuda" else torch.device("cpu")
-        created = not dist.is_initialized()
-        if created:
+        if not dist.is_initialized():
             if device.type == "cuda":
                 torch.cuda.set_device(device)
             dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=PROCESS_GROUP_TIMEOUT)
         if dist.get_world_size() != self.world_size or dist.get_rank() != self.rank:
             raise RuntimeError(f"the process group has rank {dist.get_rank()} of {dist.get_world_size()}, "
                                f"the environment says {self.rank} of {self.world_size}")
-        try:
-            yield
-        finally:
-            if created:
-                dist.destroy_process_group()
 
     # ------------------------------------------------------------------ collectives
     def _broadcast_bytes(self, data: bytes | None) -> bytes:

@@ -206,6 +206,9 @@ class Trainer:
         if not callable(getattr(policy, "compute_loss", None)):
             raise TypeError(f"{type(policy).__name__} has no compute_loss(batch) method")
         self.dist = Distributed.from_env()
+        if config.batch_size % self.dist.world_size:
+            raise ValueError(f"batch_size={config.batch_size} is the global batch and must be divisible by the "
+                             f"{self.dist.world_size} processes (each takes batch_size / {self.dist.world_size})")
         self.device = resolve_device(config.device, self.dist.local_rank)
         self.config = config.replace(device=self.device.type if self.dist.enabled else str(self.device))
         self.policy = policy.to(self.device)
@@ -343,7 +346,8 @@ class Trainer:
         fresh run in a directory holding a run, :class:`TrainingInterrupted` after SIGINT / SIGTERM.
         Distributed: every rank calls it; rank 0 takes the lock and decides how the run starts.
         """
-        with self.dist.joined(self.device), contextlib.ExitStack() as held:
+        self.dist.join(self.device)
+        with contextlib.ExitStack() as held:
 
             def lock_and_plan() -> dict[str, Any]:
                 self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -409,9 +413,8 @@ class Trainer:
         )
         self.policy.train()
         if self.dist.enabled:
-            # buffers (normaliser statistics) are equal on every rank and never change: no broadcast per step
             ids = [self.device.index] if self.device.type == "cuda" else None
-            self.model = DistributedDataParallel(_LossForward(self.policy), device_ids=ids, broadcast_buffers=False)
+            self.model = DistributedDataParallel(_LossForward(self.policy), device_ids=ids)
         try:
             with _StopSignals(notice) as stop:
                 batches = self._batches() if self.step < end else iter(())
