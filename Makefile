@@ -13,7 +13,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q --upgrade pip
 	# The local CPU wheel first: a bare `torch` would pull a multi-GB CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[all,dev]"
+	# cluster (Ray) too, so that the suite covers `reproduce --backend ray` (about 30 s, 250 MB more)
+	$(PY) -m pip install -q -e ".[all,cluster,dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)

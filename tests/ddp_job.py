@@ -1,4 +1,6 @@
-"""Run by tests/test_distributed.py under torchrun (CPU processes, gloo on loopback); not a test itself.
+"""The ranks' work in tests/test_distributed.py (CPU processes, gloo on loopback); not a test itself.
+
+The test starts ``main`` on 2 ranks with torch's elastic launcher (what torchrun runs); by hand::
 
     torchrun --nproc-per-node 2 tests/ddp_job.py OUT DATASET
 
@@ -10,9 +12,9 @@ Four trainings, each into ``OUT/<name>`` (the first ``fit`` joins the process gr
 - ``split``: the same run stopped after step 3, then resumed by a fresh Trainer holding a fresh
   policy, with every rank's RNG scrambled first: only the checkpoint can make it equal ``full``;
 - ``cli``: ``sheafpolicy train`` on the zarr store ``DATASET`` (what ``torchrun -m sheafpolicy
-  train`` runs; one launch instead of two keeps the test short, a launch costs ~15 s of imports).
+  train`` runs in each process).
 
-Each rank writes ``OUT/rank<r>.json`` with the losses it saw.
+Each rank writes ``OUT/rank<r>.json`` with the losses it saw and the train command's exit status.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from sheafpolicy.train import Trainer  # noqa: E402
 from sheafpolicy.train.distributed import Distributed  # noqa: E402
 
 
-def main(out: Path, dataset: Path) -> None:
+def main(out: Path, dataset: Path) -> int:
     torch.set_num_threads(1)
     rank = Distributed.from_env().rank
     losses = {}
@@ -46,11 +48,11 @@ def main(out: Path, dataset: Path) -> None:
     torch.manual_seed(1000 + rank)  # another initial policy and other RNG states on every rank
     second = Trainer(POLICY_CONFIG, tiny_policy(), SyntheticSequences(), out / "split").fit(resume=True)
     losses["split"] = first + second
-    (out / f"rank{rank}.json").write_text(json.dumps(losses))
     status = sheafpolicy_main(["train", "--task", "pusht2", "--method", "latenttom", "--data", str(dataset),
                                "--out", str(out / "cli"), *TINY_CLI, "steps=2", "batch_size=4", "progress=false"])
-    sys.exit(status)
+    (out / f"rank{rank}.json").write_text(json.dumps({**losses, "cli_status": status}))
+    return status
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), Path(sys.argv[2]))
+    sys.exit(main(Path(sys.argv[1]), Path(sys.argv[2])))

@@ -1,16 +1,20 @@
-"""One training over several processes: torchrun, 2 CPU processes, gloo on loopback (one launch, ~25 s).
+"""One training over several processes: 2 CPU ranks, gloo on 127.0.0.1, one launch (~10 s).
 
-The launches run under a deadline in their own session, which the test kills whatever happens,
-so no process outlives it.
+The ranks are started by torch's elastic launcher (``elastic_launch``, the machinery torchrun
+runs: rendezvous, ``RANK`` / ``WORLD_SIZE`` / ``LOCAL_RANK`` / ``MASTER_ADDR`` per process) with
+``tests/ddp_job.py``'s ``main`` as the entry point, forked from a launcher process that this
+test forks: the workers inherit the imports (a torchrun subprocess spends ~15 s importing torch
+and diffusers on this machine). The launcher has its own session, which the test kills after a
+deadline whatever happens, so no process outlives it.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import signal
 import socket
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,7 +28,7 @@ from sheafpolicy.train import TrainConfig, Trainer, latest_checkpoint, load_chec
 from sheafpolicy.train.metrics import read_metrics
 
 TESTS = Path(__file__).resolve().parent
-LAUNCH_DEADLINE_S = 240  # a launch takes ~15 s; the deadline only stops a hung one
+LAUNCH_DEADLINE_S = 180  # the launch takes ~10 s; the deadline only stops a hung one
 
 #: the real policy's run for the resume check: checkpoints after steps 3 and 6
 POLICY_CONFIG = tiny_config(steps=6, batch_size=4, checkpoint_every=3, keep_checkpoints=5)
@@ -63,27 +67,42 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def torchrun(*args: str, nproc: int = 2) -> subprocess.CompletedProcess:
-    """``torchrun --nproc-per-node nproc ARGS`` on 127.0.0.1 with a deadline; every process it started is killed after."""
-    command = [sys.executable, "-m", "torch.distributed.run", f"--nproc-per-node={nproc}", "--nnodes=1",
-               "--master-addr=127.0.0.1", f"--master-port={_free_port()}", "--max-restarts=0", "--monitor-interval=0.2",
-               *args]
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "GLOO_SOCKET_IFNAME": "lo", "PYTHONPATH": str(TESTS)}
-    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                            start_new_session=True)
+def _launcher(log: Path, nproc: int, port: int, args: tuple) -> None:
+    """The launcher process: its own session, output to ``log``, ``nproc`` forked ranks of ``ddp_job.main``."""
+    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
+
+    import ddp_job
+
+    os.setsid()
+    fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    sys.stdout = sys.stderr = open(1, "w", buffering=1, closefd=False)  # not pytest's capture: the log, by line
+    os.environ.update(GLOO_SOCKET_IFNAME="lo", OMP_NUM_THREADS="1")
+    config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=nproc, rdzv_backend="c10d",
+                          rdzv_endpoint=f"127.0.0.1:{port}", max_restarts=0, monitor_interval=0.2, start_method="fork",
+                          run_id="test_distributed")
     try:
-        output, _ = proc.communicate(timeout=LAUNCH_DEADLINE_S)
-    except subprocess.TimeoutExpired:
-        output = None
-    finally:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)  # torchrun's workers too, should any be left
-        except ProcessLookupError:
-            pass
-    if output is None:
-        output, _ = proc.communicate()
-        pytest.fail(f"torchrun did not finish within {LAUNCH_DEADLINE_S} s:\n{output[-3000:]}")
-    return subprocess.CompletedProcess(command, proc.returncode, output, "")
+        elastic_launch(config, ddp_job.main)(*args)
+    except BaseException as exc:  # a failed rank: the test reads the log
+        print(f"launch failed: {exc!r}", flush=True)
+        os._exit(1)
+    os._exit(0)
+
+
+def launch(log: Path, *args, nproc: int = 2) -> int:
+    """Run ``ddp_job.main(*args)`` on ``nproc`` ranks; returns the launcher's exit code."""
+    launcher = multiprocessing.get_context("fork").Process(target=_launcher, args=(log, nproc, _free_port(), args))
+    launcher.start()
+    launcher.join(LAUNCH_DEADLINE_S)
+    try:
+        os.killpg(launcher.pid, signal.SIGKILL)  # the launcher's session: its ranks too, should any be left
+    except ProcessLookupError:
+        pass
+    launcher.join()
+    if launcher.exitcode == -signal.SIGKILL:
+        pytest.fail(f"the ranks did not finish within {LAUNCH_DEADLINE_S} s:\n{log.read_text()[-3000:]}")
+    return launcher.exitcode
 
 
 def _tensors(run_dir: Path) -> dict[str, dict[str, torch.Tensor]]:
@@ -98,9 +117,10 @@ def job(tmp_path_factory) -> tuple[Path, str]:
     data = tmp_path_factory.mktemp("data") / "pusht2.zarr"
     assert collect_main(["--task", "pusht2", "--episodes", "2", "--out", str(data), "--quiet", "--obs_mode", "state"]) == 0
     out = tmp_path_factory.mktemp("ddp")
-    result = torchrun(str(TESTS / "ddp_job.py"), str(out), str(data))
-    assert result.returncode == 0, result.stdout[-3000:]
-    return out, result.stdout
+    log = out.parent / "ddp.log"
+    status = launch(log, out, data)
+    assert status == 0, log.read_text()[-3000:]
+    return out, log.read_text()
 
 
 def test_two_ranks_at_global_batch_b_train_like_one_process_at_batch_b(job, tmp_path):
@@ -145,6 +165,7 @@ def test_a_resumed_two_rank_run_equals_an_uninterrupted_one(job):
 def test_the_train_command_runs_under_torchrun_unchanged(job):
     job, printed = job
     assert printed.count("trained latenttom on pusht2: 2 steps") == 1  # rank 0 reports, alone
+    assert [json.loads((job / f"rank{r}.json").read_text())["cli_status"] for r in (0, 1)] == [0, 0]
     state = load_checkpoint(latest_checkpoint(job / "cli"))[1]
     assert state["step"] == 2 and state["world_size"] == 2 and len(state["rng_per_rank"]) == 2
 

@@ -26,12 +26,20 @@ stale numbers under new labels; a ``summary.json`` that names no checkpoint (wri
 results were keyed) cannot be checked and is evaluated again. The dataset is extended to ``--collect-episodes`` when it holds
 fewer (a store with more is refused). ``steps`` and ``seed`` belong to ``--steps`` / ``--seeds``:
 setting them in ``--config`` or an override is an error.
+
+Where it runs: ``--backend local`` (default) trains and evaluates one after the other in this
+process; ``--backend ray [--address auto|HOST:PORT]`` runs every (method, seed) training and
+every evaluation as a Ray task (``sheafpolicy.evaluate.cluster``; a local Ray with this machine's
+cores without ``--address``). Both write the same layout with the same functions, so a rerun with
+either backend resumes the other's results. ``--device`` (default auto: CUDA when present) is where
+every training and evaluation computes (docs/cluster.md).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import sys
 import time
@@ -47,8 +55,10 @@ from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method,
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
 from sheafpolicy.train.config import TrainConfig, load_config, parse_overrides, read_config_file
+from sheafpolicy.train.device import check_device_name, resolve_device
 
-__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
+__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "Evaluation", "RunJob", "evaluate_job", "main", "reproduce",
+           "run_locally", "train_job"]
 
 ALL_METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
 ROBUSTNESS_METHODS = ("cdp", "nddp", "latenttom", "latenttom_sl")
@@ -61,6 +71,60 @@ SWEEPS = {
 }
 #: extra evaluation conditions per task: name -> env option overrides.
 CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of a run's newest checkpoint, cached in ``RUN_DIR/eval/<name>/``."""
+
+    name: str
+    episodes: int
+    workers: int
+    faults: str | None = None
+    env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
+    device: str = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class RunJob:
+    """One (method, seed) of the protocol: its run directory, training config and evaluations."""
+
+    method: str
+    seed: int
+    run_dir: str
+    config: dict[str, Any]  # TrainConfig.to_dict()
+    evaluations: tuple[Evaluation, ...]
+
+
+def train_job(job: RunJob) -> float | None:
+    """Train (or resume, or skip) the job's run; the seconds its training took (None if unknown).
+
+    The seconds of a training done now are saved in ``RUN_DIR/train_seconds.json``."""
+    run_dir = Path(job.run_dir)
+    seconds = _train(run_dir, TrainConfig.from_dict(job.config))
+    timing_file = run_dir / "train_seconds.json"
+    if seconds:
+        atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
+    return json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None
+
+
+def evaluate_job(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
+    """Run (or read back) one evaluation of the job's run."""
+    return _evaluate(Path(job.run_dir), evaluation.name, evaluation.episodes, evaluation.workers, evaluation.faults,
+                     dict(evaluation.env_overrides), device=evaluation.device)
+
+
+def run_locally(jobs: list[RunJob]) -> dict[tuple[str, int], dict[str, Any]]:
+    """Every job in this process, one after the other: ``{(method, seed): {"train_seconds", "eval"}}``."""
+    done = {}
+    for job in jobs:
+        print(f"== {job.method} seed {job.seed}: train ({job.config['steps']} steps) -> {job.run_dir}")
+        entry = {"train_seconds": train_job(job), "eval": {}}
+        for evaluation in job.evaluations:
+            print(f"   evaluate {evaluation.name}: {evaluation.faults or 'no faults'} ({evaluation.episodes} episodes)")
+            entry["eval"][evaluation.name] = evaluate_job(job, evaluation)
+        done[job.method, job.seed] = entry
+    return done
 
 
 def _train(run_dir: Path, config: TrainConfig) -> float:
@@ -90,7 +154,7 @@ def _train(run_dir: Path, config: TrainConfig) -> float:
 
 
 def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
-              env_overrides: dict | None = None) -> dict[str, Any]:
+              env_overrides: dict | None = None, device: str = "auto") -> dict[str, Any]:
     """Evaluate the run's newest checkpoint (or return the cached summary made with the same settings)."""
     out = run_dir / "eval" / name
     settings = {"episodes": episodes, "faults": faults or "none", "env": env_overrides or {}, "seed": EVAL_SEED,
@@ -105,11 +169,31 @@ def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str
                 raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
                                  "remove it or pass the settings it was made with")
             return summary
-    rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides)
+    rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides,
+                               device=device)
     summary = {**settings, **summarize(rows)}
     write_csv(rows, out / "episodes.csv")
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env_options: dict) -> list[RunJob]:
+    """One job per (method, seed): the config of its training and the evaluations of its checkpoint."""
+    jobs = []
+    for method in args.methods:
+        for seed in range(args.seeds):
+            overrides = [f"steps={args.steps}", f"seed={seed}", f"device={args.device}", *args.overrides]
+            config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
+            evaluations = [Evaluation(name, args.episodes, args.workers, env_overrides=tuple(sorted(extra.items())),
+                                      device=args.device) for name, extra in conditions.items()]
+            if args.robustness and method in ROBUSTNESS_METHODS:
+                evaluations += [
+                    Evaluation(f"{sweep}_{severity}", args.robustness_episodes, args.workers, spec,
+                               tuple(sorted(env_options.items())), args.device)
+                    for sweep, (_, points) in SWEEPS.items() for severity, spec in points
+                ]
+            jobs.append(RunJob(method, seed, str(out / method / f"seed_{seed}"), config.to_dict(), tuple(evaluations)))
+    return jobs
 
 
 def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
@@ -175,36 +259,26 @@ def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str
 
 def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     _refuse_fixed_keys(args)
+    if args.backend == "local":
+        resolve_device(args.device)  # before any collection; a cluster's devices are checked on its nodes
+    else:
+        check_device_name(args.device, where="--device")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "dataset.zarr"
     _prepare_dataset(args, data)
     env_options = parse_env_options(args.env_option)
     conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
+    jobs = _plan(args, out, data, conditions, env_options)
+    if args.backend == "ray":
+        from sheafpolicy.evaluate.cluster import run_on_ray
+
+        done = run_on_ray(jobs, train_job, evaluate_job, address=args.address)
+    else:
+        done = run_locally(jobs)
     results: dict[str, dict[int, dict[str, Any]]] = {}
-    for method in args.methods:
-        for seed in range(args.seeds):
-            run_dir = out / method / f"seed_{seed}"
-            overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
-            config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
-            print(f"== {method} seed {seed}: train ({config.steps} steps) -> {run_dir}")
-            seconds = _train(run_dir, config)
-            timing_file = run_dir / "train_seconds.json"
-            if seconds:
-                atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
-            entry = {"train_seconds": json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None, "eval": {}}
-            for name, env_overrides in conditions.items():
-                print(f"   evaluate {name}: {args.episodes} episodes")
-                entry["eval"][name] = _evaluate(run_dir, name, args.episodes, args.workers, env_overrides=env_overrides)
-            if args.robustness and method in ROBUSTNESS_METHODS:
-                for sweep, (_, points) in SWEEPS.items():
-                    for severity, spec in points:
-                        print(f"   evaluate {sweep} {severity}: {spec} ({args.robustness_episodes} episodes)")
-                        entry["eval"][f"{sweep}_{severity}"] = _evaluate(
-                            run_dir, f"{sweep}_{severity}", args.robustness_episodes, args.workers, faults=spec,
-                            env_overrides=env_options
-                        )
-            results.setdefault(method, {})[seed] = entry
+    for job in jobs:
+        results.setdefault(job.method, {})[job.seed] = done[job.method, job.seed]
     figures = _write_figures(out, args, results, conditions, env_options)
     _write_results(out, args, results, conditions, figures)
     return results
@@ -282,6 +356,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="episodes per seed and fault severity (default: --episodes)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
                         help="env option for every evaluation (e.g. max_steps=60)")
+    parser.add_argument("--device", default="auto",
+                        help="where trainings and evaluations compute: auto (CUDA when present), cpu, cuda, cuda:K, mps")
+    parser.add_argument("--backend", default="local", choices=("local", "ray"),
+                        help="local: one job after the other here; ray: every training and evaluation a Ray task")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster to join (auto, or HOST:PORT of its head); "
+                             "default: start a local Ray with this machine's cores")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
     args = parser.parse_args(argv)
     args.argv = argv
@@ -292,6 +373,9 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             print(f"sheafpolicy reproduce: error: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
+    if args.address is not None and args.backend != "ray":
+        print("sheafpolicy reproduce: error: --address needs --backend ray", file=sys.stderr)
+        return 2
     started = time.perf_counter()
     try:
         reproduce(args)

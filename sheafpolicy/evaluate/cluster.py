@@ -1,0 +1,108 @@
+"""``reproduce --backend ray``: the protocol's trainings and evaluations as Ray tasks (docs/cluster.md).
+
+    sheafpolicy reproduce --task pusht2 --backend ray                  # a local Ray with this machine's cores
+    sheafpolicy reproduce --task pusht2 --backend ray --address auto   # the cluster this node joined (`ray start`)
+
+Each (method, seed) training is one task; each evaluation of it is one task that Ray starts once
+the training has finished. Resources: a training asks for ``torch_threads`` CPUs, plus one GPU when
+the runs compute on a GPU (``--device cuda``, or ``auto`` on a cluster that has GPUs; Ray's
+``CUDA_VISIBLE_DEVICES`` makes it the task's ``cuda:0``); an evaluation asks for its ``workers``
+CPUs (the simulator runs on CPUs) and, on a GPU, a quarter of one. Every task calls the same
+function as the local backend on the same run directory, so the files are the same whichever
+backend wrote them, and a rerun with either resumes the other's. A task whose worker or node
+dies is retried (up to :data:`RETRIES` times): a training resumes from the run's newest
+checkpoint, an evaluation starts over. Errors in a task (bad input) are raised here as raised there.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+from tqdm.auto import tqdm
+
+__all__ = ["EVALUATION_GPU_SHARE", "RETRIES", "run_on_ray"]
+
+#: how often Ray reruns a task whose worker process or node died (not on an error raised by the task).
+RETRIES = 3
+#: the GPU fraction an evaluation task asks for when the runs compute on GPUs (4 share one).
+EVALUATION_GPU_SHARE = 0.25
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ValueError("--backend ray needs Ray: pip install 'sheafpolicy[cluster]'") from None
+    return ray
+
+
+def _evaluate_after_training(train_seconds: float | None, evaluate: Callable, job: Any, evaluation: Any) -> dict:
+    """An evaluation task: Ray passes the finished training's result, so it starts after it."""
+    return evaluate(job, evaluation)
+
+
+def _gpus_per_training(ray: Any, device: str) -> int:
+    """1 when the runs compute on a GPU, else 0; refuses a GPU device on a cluster without GPUs."""
+    gpus = ray.cluster_resources().get("GPU", 0)
+    if device.startswith("cuda:"):
+        raise ValueError(f"--device {device} with --backend ray: every task gets its own GPU; pass --device cuda")
+    if device == "cuda" and gpus == 0:
+        raise ValueError("--device cuda: the Ray cluster has no GPU; pass --device cpu or --device auto")
+    if device == "mps":
+        raise ValueError("--device mps with --backend ray: Ray does not schedule Apple GPUs; pass --device cpu")
+    return 1 if device == "cuda" or (device == "auto" and gpus > 0) else 0
+
+
+def run_on_ray(jobs: list, train: Callable, evaluate: Callable, address: str | None = None) -> dict[tuple[str, int], dict]:
+    """Run ``train(job)`` and ``evaluate(job, evaluation)`` for every job as Ray tasks.
+
+    address: ``None`` starts a local Ray with ``os.cpu_count()`` CPUs; ``"auto"`` or ``"HOST:PORT"``
+    joins a running cluster. Returns ``{(method, seed): {"train_seconds": ..., "eval": {name: summary}}}``
+    like the local backend.
+    """
+    ray = _import_ray()
+    started = not ray.is_initialized()
+    if started:
+        if address is None:
+            ray.init(num_cpus=os.cpu_count(), log_to_driver=True)
+        else:
+            ray.init(address=address, log_to_driver=True)
+    try:
+        gpus = _gpus_per_training(ray, jobs[0].config["device"]) if jobs else 0
+        tasks: dict[Any, tuple[Any, str | None]] = {}
+        for job in jobs:
+            trained = ray.remote(train).options(
+                num_cpus=job.config["torch_threads"], num_gpus=gpus, max_retries=RETRIES, name=f"train {job.method} seed {job.seed}"
+            ).remote(job)
+            tasks[trained] = (job, None)
+            for evaluation in job.evaluations:
+                evaluated = ray.remote(_evaluate_after_training).options(
+                    num_cpus=evaluation.workers, num_gpus=EVALUATION_GPU_SHARE if gpus else 0, max_retries=RETRIES,
+                    name=f"evaluate {job.method} seed {job.seed} {evaluation.name}",
+                ).remote(trained, evaluate, job, evaluation)
+                tasks[evaluated] = (job, evaluation.name)
+        done = {(job.method, job.seed): {"train_seconds": None, "eval": {e.name: None for e in job.evaluations}}
+                for job in jobs}
+        with tqdm(total=len(tasks), desc="ray tasks", unit="task") as bar:
+            waiting = list(tasks)
+            while waiting:
+                (ready,), waiting = ray.wait(waiting, num_returns=1)
+                job, name = tasks[ready]
+                try:
+                    value = ray.get(ready)
+                except ray.exceptions.RayTaskError as exc:  # the task's own exception, as the local backend raises it
+                    raise (exc.cause if isinstance(exc.cause, BaseException) else exc) from None
+                entry = done[job.method, job.seed]
+                if name is None:
+                    entry["train_seconds"] = value
+                    bar.write(f"== {job.method} seed {job.seed}: trained -> {job.run_dir}")
+                else:
+                    entry["eval"][name] = value
+                    bar.write(f"   {job.method} seed {job.seed}: evaluated {name}")
+                bar.update(1)
+        return done
+    finally:
+        if started:
+            ray.shutdown()
