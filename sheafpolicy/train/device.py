@@ -28,6 +28,7 @@ from sheafpolicy.nn.stacking import ModuleStack
 __all__ = [
     "DEVICE_NAMES",
     "PRECISIONS",
+    "RECOMPILE_LIMIT",
     "autocast",
     "check_device_name",
     "compile_stacks",
@@ -116,10 +117,20 @@ def to_device(batch: Any, device: torch.device, non_blocking: bool = False) -> A
     return tree_map(lambda x: x.to(device, non_blocking=non_blocking) if isinstance(x, torch.Tensor) else x, batch)
 
 
+#: compiled graphs allowed per function: every stack (and every input structure: training batch,
+#: batch-1 inference) compiles ``ModuleStack.forward`` anew, and torch's default of 8 would send a
+#: policy's 5 stacks x 2 uses back to eager mode.
+RECOMPILE_LIMIT = 64
+
+
 def compile_stacks(module: nn.Module, **options: Any) -> int:
     """``torch.compile`` every :class:`~sheafpolicy.nn.stacking.ModuleStack` in ``module`` (the per-agent
     encoders, heads and predictors) in place (``nn.Module.compile``: the ``state_dict`` keys do not
-    change, so checkpoints of compiled and plain runs are interchangeable); returns how many."""
+    change, so checkpoints of compiled and plain runs are interchangeable); returns how many.
+    The first call of each stack compiles it (minutes on a CPU, see docs/benchmarks.md)."""
+    config = torch._dynamo.config
+    limit = "recompile_limit" if hasattr(config, "recompile_limit") else "cache_size_limit"  # the name before torch 2.6
+    setattr(config, limit, max(getattr(config, limit), RECOMPILE_LIMIT))
     stacks = [m for m in module.modules() if isinstance(m, ModuleStack)]
     for stack in stacks:
         stack.compile(**options)

@@ -482,11 +482,14 @@ class Trainer:
             values["grad_norm"] = float(nn.utils.clip_grad_norm_(self.policy.parameters(), self.config.grad_clip))
         if self.scaler is None:
             self.optimizer.step()
+            self.lr_scheduler.step()
         else:
             self.scaler.step(self.optimizer)  # skipped when a gradient is inf / nan (fp16 overflow)
             self.scaler.update()
             values["grad_scale"] = float(self.scaler.get_scale())
-        self.lr_scheduler.step()
+            with warnings.catch_warnings():  # the schedule follows the steps taken, skipped ones included
+                warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step()` before", UserWarning)
+                self.lr_scheduler.step()
         if self.ema is not None:
             self.ema.update(self.policy)
         self.step += 1
