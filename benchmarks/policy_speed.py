@@ -7,6 +7,11 @@ Writes benchmarks/results/policy_speed.json and prints a markdown table.
 
     .venv/bin/python benchmarks/policy_speed.py            # ~6 min on the shared 2-core CPU
     .venv/bin/python benchmarks/policy_speed.py --repeats 1 --agents 2 4   # quicker
+    .venv/bin/python benchmarks/policy_speed.py --device cuda --precision bf16 [--compile]
+
+``--device`` / ``--precision`` / ``--compile`` apply to every case (the training step under
+autocast, fp16 with a GradScaler; inference under autocast; ``--compile``: torch.compile of the
+per-agent stacks, warmed up before timing). benchmarks/gpu_check.py uses these functions.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+from sheafpolicy.train.device import PRECISIONS, autocast, compile_stacks, grad_scaler, resolve_device
 
 RESULTS = Path(__file__).resolve().parent / "results" / "policy_speed.json"
 
@@ -39,35 +45,75 @@ def make_config(method: str, n: int, image: bool, batched: bool, ddim_steps: int
                         batched_agents=batched, num_inference_steps=ddim_steps)
 
 
-def make_batch(cfg: PolicyConfig, b: int) -> dict:
+def make_batch(cfg: PolicyConfig, b: int, device: torch.device = torch.device("cpu")) -> dict:
     obs = {
-        a: {k: torch.randint(0, 256, (b, cfg.n_obs_steps, *s), dtype=torch.uint8) if k.endswith("rgb") else torch.randn(b, cfg.n_obs_steps, *s)
+        a: {k: torch.randint(0, 256, (b, cfg.n_obs_steps, *s), dtype=torch.uint8, device=device) if k.endswith("rgb")
+            else torch.randn(b, cfg.n_obs_steps, *s, device=device)
             for k, s in cfg.obs_shapes[a].items()}
         for a in cfg.agents
     }
-    return {"obs": obs, "action": {a: torch.randn(b, cfg.horizon, 2) for a in cfg.agents}}
+    return {"obs": obs, "action": {a: torch.randn(b, cfg.horizon, cfg.action_dims[a], device=device) for a in cfg.agents}}
 
 
-def timed(fn, repeats: int) -> dict:
-    fn()  # warm-up
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, repeats: int, device: torch.device = torch.device("cpu"), warmup: int = 1) -> dict:
+    """Wall-clock seconds of ``fn()`` (kernels finished: CUDA is synchronised), after ``warmup`` calls;
+    ``first_s`` is the first warm-up call (with ``--compile``: the compilation)."""
+    first = None
+    for _ in range(warmup):
+        t = time.perf_counter()
+        fn()
+        _synchronize(device)
+        first = time.perf_counter() - t if first is None else first
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
         fn()
+        _synchronize(device)
         times.append(time.perf_counter() - t)
-    return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+    return {"median_s": statistics.median(times), "min_s": min(times), "first_s": first, "repeats": repeats}
 
 
-def train_step_fn(policy: LatentToMPolicy, batch: dict):
+def train_step_fn(policy: LatentToMPolicy, batch: dict, precision: str = "fp32"):
+    """One AdamW step as the trainer takes it (autocast; fp16 with a GradScaler)."""
+    device = policy.device
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    scaler = grad_scaler(device, precision)
 
     def step():
-        out = policy.compute_loss(batch)
+        with autocast(device, precision):
+            loss = policy.compute_loss(batch)["loss"]
         opt.zero_grad(set_to_none=True)
-        out["loss"].backward()
-        opt.step()
+        if scaler is None:
+            loss.backward()
+            opt.step()
+        else:
+            scaler.scale(loss).backward()
+            scaler.step(opt)
+            scaler.update()
 
     return step
+
+
+def infer_fn(policy: LatentToMPolicy, obs: dict, precision: str = "fp32"):
+    """One control step's action chunk (``predict_action``) under autocast."""
+
+    def act():
+        with autocast(policy.device, precision):
+            policy.predict_action(obs)
+
+    return act
+
+
+def prepared_policy(cfg: PolicyConfig, device: torch.device, compile: bool, train: bool) -> LatentToMPolicy:
+    policy = LatentToMPolicy(cfg).to(device).train(train)
+    if compile:
+        compile_stacks(policy)
+    return policy
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -77,8 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-batch-lowdim", type=int, default=32)
     parser.add_argument("--train-batch-image", type=int, default=4)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu", help="auto, cpu, cuda, cuda:K or mps")
+    parser.add_argument("--precision", default="fp32", choices=PRECISIONS)
+    parser.add_argument("--compile", action="store_true", help="torch.compile the per-agent stacks (warmed up first)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
@@ -93,24 +143,17 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for kind, obs, n, batched, method, steps in tqdm(cases, desc="policy_speed"):
         cfg = make_config(method, n, obs == "image", batched, steps or 10)
-        policy = LatentToMPolicy(cfg)
+        policy = prepared_policy(cfg, device, args.compile, train=kind == "train")
         if kind == "train":
-            policy.train()
             b = args.train_batch_image if obs == "image" else args.train_batch_lowdim
-            result = timed(train_step_fn(policy, make_batch(cfg, b)), args.repeats)
+            result = timed(train_step_fn(policy, make_batch(cfg, b, device), args.precision), args.repeats, device)
         else:
-            policy.eval()
             b = 1
-            batch = make_batch(cfg, 1)
-            result = timed(lambda: policy.predict_action(batch["obs"]), args.repeats)
+            result = timed(infer_fn(policy, make_batch(cfg, 1, device)["obs"], args.precision), args.repeats, device)
         rows.append({"kind": kind, "obs": obs, "agents": n, "batched": batched, "method": method, "ddim_steps": steps,
                      "batch": b, **result})
 
-    machine = {
-        "description": f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)",
-        "platform": platform.platform(), "processor": platform.processor(), "torch": torch.__version__,
-        "threads": args.threads,
-    }
+    machine = {**machine_facts(device), "threads": args.threads, "precision": args.precision, "compile": args.compile}
     payload = {"machine": machine, "config": "PolicyConfig defaults (small)", "rows": rows,
                "command": "benchmarks/policy_speed.py " + " ".join(argv or [])}
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -119,6 +162,19 @@ def main(argv: list[str] | None = None) -> int:
     os.replace(f.name, args.out)
     print(table(rows))
     return 0
+
+
+def machine_facts(device: torch.device) -> dict:
+    """What the numbers were measured on (the GPU named when there is one)."""
+    facts = {"platform": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
+             "torch": torch.__version__, "device": str(device)}
+    if device.type == "cuda":
+        props = torch.cuda.get_device_properties(device)
+        facts.update(gpu=props.name, gpu_memory_gib=round(props.total_memory / 2**30, 1), cuda=torch.version.cuda)
+        facts["description"] = f"{props.name}, {os.cpu_count()} CPU cores"
+    else:
+        facts["description"] = f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)"
+    return facts
 
 
 def _lookup(rows, **key):

@@ -33,6 +33,7 @@ from sheafpolicy.evaluate.plots import plot_demo
 from sheafpolicy.evaluate.report import summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, list_checkpoints
 from sheafpolicy.train.config import TrainConfig
+from sheafpolicy.train.device import resolve_device
 from sheafpolicy.train.metrics import read_metrics
 
 __all__ = ["DemoBudget", "main", "run_demo"]
@@ -69,12 +70,12 @@ class DemoBudget:
         return cls(collect_episodes=4, train_steps=4, batch_size=8, eval_episodes=2)
 
 
-def _train_config(method: str, data: Path, budget: DemoBudget) -> TrainConfig:
+def _train_config(method: str, data: Path, budget: DemoBudget, device: str = "auto") -> TrainConfig:
     return TrainConfig(
         task="pusht2", method=method, data=str(data), seed=budget.seed, steps=budget.train_steps,
         batch_size=budget.batch_size, lr=1e-3, warmup_steps=min(50, budget.train_steps // 10),
         log_every=max(1, min(10, budget.train_steps // 10)), checkpoint_every=budget.train_steps,
-        keep_checkpoints=1, progress=False, policy=dict(budget.policy),
+        keep_checkpoints=1, progress=False, policy=dict(budget.policy), device=device,
     )
 
 
@@ -122,8 +123,9 @@ def _collect(path: Path, episodes: int, seed: int, workers: int) -> None:
     collect("pusht2", episodes, path, workers=workers, seed=seed, resume=True, options={"obs_mode": "state"})
 
 
-def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
-    """Run the four phases; returns ``{method: summary}``."""
+def run_demo(out: Path, budget: DemoBudget, workers: int = 2, device: str = "auto") -> dict:
+    """Run the four phases; returns ``{method: summary}``. ``device``: where the policies train and act."""
+    resolve_device(device)  # before any work
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     started = time.perf_counter()
@@ -132,7 +134,7 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
     _collect(data, budget.collect_episodes, budget.seed, workers)  # continues (or reuses) an existing store
     timings["collect"] = time.perf_counter() - started
 
-    configs = {m: _train_config(m, data, budget) for m in METHODS}
+    configs = {m: _train_config(m, data, budget, device) for m in METHODS}
     print(f"[2/4] training {' and '.join(METHODS)}: {budget.train_steps} steps, batch {budget.batch_size}, "
           f"same network, data and seed")
     t = time.perf_counter()
@@ -142,7 +144,8 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
     print(f"[3/4] evaluating both on the same {budget.eval_episodes} unseen start states")
     t = time.perf_counter()
     jobs = {
-        m: EvalJob.make(out / m, budget.eval_episodes, video_dir=out / m / "eval" / "videos" if m == "latenttom" else None)
+        m: EvalJob.make(out / m, budget.eval_episodes, video_dir=out / m / "eval" / "videos" if m == "latenttom" else None,
+                        device=device)
         for m in METHODS
     }
     summaries = {}
@@ -153,7 +156,7 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2) -> dict:
 
     print("[4/4] writing the figures")
     figure = plot_demo({m: out / m / "metrics.csv" for m in METHODS}, summaries, out / "demo.png")
-    policy, env, _ = load_run(out / "latenttom")
+    policy, env, _ = load_run(out / "latenttom", device=device)
     embeddings = plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
                                     out / "consensus_pca.png", title="latenttom")
     env.close()
@@ -199,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="runs/demo", help="output directory (default runs/demo)")
     parser.add_argument("--quick", action="store_true", help="tiny budgets (a smoke test, not a result)")
     parser.add_argument("--workers", type=int, default=2, help="evaluation worker processes (default 2)")
+    parser.add_argument("--device", default="auto", help="auto (CUDA when present, else CPU), cpu, cuda, cuda:K or mps")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     out = Path(args.out)
     budget = DemoBudget.quick() if args.quick else DemoBudget()
@@ -208,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     try:
-        run_demo(out, budget, workers=args.workers)
+        run_demo(out, budget, workers=args.workers, device=args.device)
     except USER_ERRORS as exc:
         return report("demo", exc)
     return 0

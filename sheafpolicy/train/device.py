@@ -56,13 +56,8 @@ def resolve_device(name: str, local_rank: int | None = None) -> torch.device:
     ``cuda:<local_rank>`` (one GPU per process), and a fixed ``cuda:K`` is refused.
     """
     check_device_name(name)
-    if name == "auto":
-        if torch.cuda.is_available():
-            name = "cuda"
-        elif local_rank is None and torch.backends.mps.is_available():
-            name = "mps"
-        else:
-            name = "cpu"
+    if name == "auto":  # MPS only when asked for: it lacks float64 and some of torch's ops
+        name = "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cpu":
         return torch.device("cpu")
     if name == "mps":

@@ -45,6 +45,7 @@ import json
 import math
 import os
 import random
+import re
 import shutil
 import signal
 import threading
@@ -488,7 +489,7 @@ class Trainer:
             self.scaler.update()
             values["grad_scale"] = float(self.scaler.get_scale())
             with warnings.catch_warnings():  # the schedule follows the steps taken, skipped ones included
-                warnings.filterwarnings("ignore", "Detected call of `lr_scheduler.step()` before", UserWarning)
+                warnings.filterwarnings("ignore", re.escape("Detected call of `lr_scheduler.step()` before"), UserWarning)
                 self.lr_scheduler.step()
         if self.ema is not None:
             self.ema.update(self.policy)
