@@ -9,9 +9,20 @@ Writes benchmarks/results/policy_speed.json and prints a markdown table.
     .venv/bin/python benchmarks/policy_speed.py --repeats 1 --agents 2 4   # quicker
     .venv/bin/python benchmarks/policy_speed.py --device cuda --precision bf16 [--compile]
 
-``--device`` / ``--precision`` / ``--compile`` apply to every case (the training step under
-autocast, fp16 with a GradScaler; inference under autocast; ``--compile``: torch.compile of the
-per-agent stacks, warmed up before timing). benchmarks/gpu_check.py uses these functions.
+``--device`` / ``--precision`` / ``--compile`` apply to every case of the main table (the training
+step under autocast, fp16 with a GradScaler; inference under autocast; ``--compile``:
+torch.compile of the per-agent stacks, warmed up before timing). benchmarks/gpu_check.py uses
+these functions.
+
+``--heads`` instead compares the denoiser heads at the demo's sizes (NDDP, two agents, low-dim
+pusht2 shapes, horizon 8, 4 executed steps, DDIM 10): the ``[32, 64]`` U-Net pair against
+``head="mlp"`` (width 256, 3 blocks), training step at batch 32 and ``predict_action`` at batch 1,
+the two heads' calls alternating; writes ``benchmarks/results/policy_speed_heads.json``.
+
+``--inference-paths`` measures the two inference paths of ``ModuleStack`` (cached standalone
+member copies against one vmapped call) for ``latenttom_sl`` at N = 2, 3, 4, 8 agents (low-dim,
+batch 1, DDIM 10, the default small network), alternating; writes
+``benchmarks/results/policy_speed_inference_paths.json``.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -116,6 +128,89 @@ def prepared_policy(cfg: PolicyConfig, device: torch.device, compile: bool, trai
     return policy
 
 
+def head_comparison(repeats: int, out: Path, argv: list[str]) -> int:
+    """The ``--heads`` case of the module docstring."""
+    shapes = {a: {"ego/eef": (2,), "con/state": (8,)} for a in ("arm0", "arm1")}
+    policies, batches = {}, {}
+    for head in ("unet", "mlp"):
+        torch.manual_seed(0)
+        cfg = PolicyConfig(method="nddp", agents=list(shapes), edges=[[0, 1]], obs_shapes=shapes, action_dims={a: 2 for a in shapes},
+                           horizon=8, n_obs_steps=2, n_action_steps=4, down_dims=(32, 64), head=head)
+        policies[head] = LatentToMPolicy(cfg)
+        batches[head] = make_batch(cfg, 32)
+    steps = {h: train_step_fn(p.train(), batches[h]) for h, p in policies.items()}
+    obs = {h: {a: {k: v[:1] for k, v in o.items()} for a, o in batches[h]["obs"].items()} for h in policies}
+    times = {(kind, h): [] for kind in ("train", "infer") for h in policies}
+    for h in policies:  # warm-up
+        steps[h]()
+    for _ in range(repeats):
+        for h in policies:
+            start = time.perf_counter()
+            steps[h]()
+            times["train", h].append(time.perf_counter() - start)
+    for p in policies.values():  # inference after training: the weights stay fixed from here on
+        p.eval()
+    for _ in range(repeats):
+        for h, p in policies.items():
+            start = time.perf_counter()
+            p.predict_action(obs[h])
+            times["infer", h].append(time.perf_counter() - start)
+    rows = []
+    for kind in ("train", "infer"):
+        ratios = [m / u for m, u in zip(times[kind, "mlp"], times[kind, "unet"])]
+        row = {"kind": kind, **{f"{h}_median_ms": 1e3 * statistics.median(times[kind, h]) for h in policies},
+               "mlp_over_unet_median": statistics.median(ratios), "mlp_over_unet_range": [min(ratios), max(ratios)]}
+        rows.append(row)
+        print(f"{kind}: unet {row['unet_median_ms']:.1f} ms, mlp {row['mlp_median_ms']:.1f} ms, "
+              f"mlp / unet {row['mlp_over_unet_median']:.2f}x (range {min(ratios):.2f}-{max(ratios):.2f})")
+    params = {h: sum(q.numel() for q in p.parameters()) for h, p in policies.items()}
+    payload = {"machine": {"description": f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)",
+                           "platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+               "config": "NDDP, 2 agents, horizon 8, U-Net (32, 64) vs mlp 256 x 3, train batch 32, inference batch 1, DDIM 10",
+               "parameters": params, "repeats": repeats, "rows": rows, "command": "benchmarks/policy_speed.py " + " ".join(argv)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
+        json.dump(payload, f, indent=1)
+    os.replace(f.name, out)
+    return 0
+
+
+def inference_paths(repeats: int, out: Path, argv: list[str]) -> int:
+    """The ``--inference-paths`` case of the module docstring."""
+    from sheafpolicy.nn.stacking import ModuleStack
+
+    cases = {}
+    for n in (2, 3, 4, 8):
+        cfg = make_config("latenttom_sl", n, False, True, 10)
+        cases[n] = (LatentToMPolicy(cfg).eval(), make_batch(cfg, 1)["obs"])
+    paths = {"cached": 8, "vmapped": 1}  # ModuleStack.cached_inference_max for each path
+    times = {(n, path): [] for n in cases for path in paths}
+    default = ModuleStack.cached_inference_max
+    try:
+        for _ in range(repeats):
+            for n, (policy, obs) in cases.items():
+                for path, limit in paths.items():
+                    ModuleStack.cached_inference_max = limit
+                    policy.predict_action(obs)  # (re)builds the copies outside the timing
+                    start = time.perf_counter()
+                    policy.predict_action(obs)
+                    times[n, path].append(time.perf_counter() - start)
+    finally:
+        ModuleStack.cached_inference_max = default
+    rows = [{"agents": n, **{f"{path}_median_ms": 1e3 * statistics.median(times[n, path]) for path in paths}} for n in cases]
+    for r in rows:
+        print(f"N={r['agents']}: cached copies {r['cached_median_ms']:.0f} ms, vmapped {r['vmapped_median_ms']:.0f} ms")
+    payload = {"machine": {"description": f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)",
+                           "platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
+               "config": "latenttom_sl, low-dim, batch 1, DDIM 10, PolicyConfig defaults (small)", "repeats": repeats,
+               "rows": rows, "command": "benchmarks/policy_speed.py " + " ".join(argv)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
+        json.dump(payload, f, indent=1)
+    os.replace(f.name, out)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8])
@@ -126,11 +221,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu", help="auto, cpu, cuda, cuda:K or mps")
     parser.add_argument("--precision", default="fp32", choices=PRECISIONS)
     parser.add_argument("--compile", action="store_true", help="torch.compile the per-agent stacks (warmed up first)")
-    parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--heads", action="store_true", help="compare the U-Net and MLP heads instead (module docstring)")
+    parser.add_argument("--inference-paths", action="store_true", help="compare ModuleStack's two inference paths instead")
     args = parser.parse_args(argv)
     device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    if args.inference_paths:
+        return inference_paths(args.repeats, args.out or RESULTS.with_name("policy_speed_inference_paths.json"), list(argv or sys.argv[1:]))
+    if args.heads:
+        return head_comparison(args.repeats, args.out or RESULTS.with_name("policy_speed_heads.json"), list(argv or sys.argv[1:]))
+    args.out = args.out or RESULTS
 
     cases = []
     for obs in ("lowdim", "image"):

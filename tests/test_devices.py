@@ -72,7 +72,7 @@ def heterogeneous_policy() -> LatentToMPolicy:
     config = PolicyConfig(
         method="latenttom", agents=list(AGENTS), edges=[[0, 1]],
         obs_shapes={a: {"ego/eef": (2,), "con/state": (8,)} for a in AGENTS}, action_dims={a: 2 for a in AGENTS},
-        horizon=4, n_obs_steps=2, n_action_steps=2, ego_dim=4, con_dim={"arm0": 4, "arm1": 6}, restriction_maps="general",
+        horizon=4, n_obs_steps=2, n_action_steps=2, ego_dim=4, con_dim={"arm0": 4, "arm1": 6}, restriction_maps="orthogonal",
         encoder_hidden=(8,),
         down_dims=(8, 16), diffusion_step_embed_dim=8, tom_hidden=(8,), confidence_hidden=8, num_inference_steps=2,
     )

@@ -17,8 +17,9 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch._C._functorch import is_batchedtensor  # is x a vmapped tensor; private, in torch since 2.0
 
-__all__ = ["ConditionalUnet1D", "Conv1d", "SinusoidalPosEmb"]
+__all__ = ["ConditionalUnet1D", "Conv1d", "SinusoidalPosEmb", "diffusion_step_encoder"]
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -37,17 +38,25 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat((angles.sin(), angles.cos()), dim=-1)
 
 
+def diffusion_step_encoder(dim: int) -> nn.Sequential:
+    """Diffusion Policy's step embedding ``Linear(Mish(Linear(emb(k))))``: ``[B] -> [B, dim]``."""
+    return nn.Sequential(SinusoidalPosEmb(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+
+
 class Conv1d(nn.Conv1d):
-    """``nn.Conv1d`` (groups=1, dilation=1) that runs small inputs (``B * T_out <= matmul_limit``) as
-    unfold + matmul. Same result; on CPU at batch 1 it is several times faster than a convolution,
-    and under ``vmap`` over agents it becomes one ``bmm`` instead of a slow grouped convolution."""
+    """``nn.Conv1d`` (groups=1, dilation=1) that runs small inputs under ``vmap``
+    (``B * T_out <= matmul_limit``) as unfold + matmul. Same result; under ``vmap`` over agents the
+    convolution becomes a slow grouped convolution on this CPU, the matmul one ``bmm``. Outside
+    ``vmap`` (inference runs standalone member copies, ``ModuleStack``) the plain convolution is
+    faster at batch 1 (0.66x the matmul path's time for the [32, 64] U-Net, docs/benchmarks.md)."""
 
     matmul_limit = 128
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
         t_out = (x.shape[-1] + 2 * pad - k) // stride + 1
-        if self.groups != 1 or self.dilation != (1,) or x.shape[0] * t_out > self.matmul_limit:
+        if (self.groups != 1 or self.dilation != (1,) or x.shape[0] * t_out > self.matmul_limit
+                or not is_batchedtensor(x)):
             return super().forward(x)
         cols = F.pad(x, (pad, pad)).unfold(-1, k, stride)  # [B, C, T_out, k]
         cols = cols.transpose(-2, -3).flatten(-2)  # [B, T_out, C*k]
@@ -66,6 +75,11 @@ class Conv1dBlock(nn.Sequential):
             nn.GroupNorm(n_groups, out_channels),
             nn.Mish(),
         )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # the functions directly: two module calls fewer per block (batch-1 inference is call-bound)
+        norm = self[1]
+        return F.mish(F.group_norm(self[0](x), norm.num_groups, norm.weight, norm.bias, norm.eps))
 
 
 class ConditionalResidualBlock1D(nn.Module):
@@ -105,9 +119,7 @@ class ConditionalUnet1D(nn.Module):
         if bad:
             raise ValueError(f"every down_dims entry must be divisible by n_groups={n_groups}; got {bad}")
         dsed = diffusion_step_embed_dim
-        self.step_encoder = nn.Sequential(
-            SinusoidalPosEmb(dsed), nn.Linear(dsed, 4 * dsed), nn.Mish(), nn.Linear(4 * dsed, dsed)
-        )
+        self.step_encoder = diffusion_step_encoder(dsed)
         cond_dim = dsed + global_cond_dim
         block = lambda i, o: ConditionalResidualBlock1D(i, o, cond_dim, kernel_size, n_groups)  # noqa: E731
         dims = (input_dim, *down_dims)
