@@ -8,15 +8,18 @@ Cases, in this order, each written to ``--out`` as soon as it is measured (a cas
 after ``--budget-s`` is recorded as skipped, one that fails as its error):
 
 1. inference latency per control step (``predict_action``, batch 1, 2 agents, state observations,
-   LatentToM+SL, DDIM 10) for each preset at fp32 and bf16;
-2. training samples/s (one AdamW step on a batch of ``--batch``, LatentToM) for each preset at
+   LatentToM+SL, DDIM 10) for each preset, fp32 and bf16;
+2. training samples/s (one AdamW step on a batch of ``--batch``, LatentToM) for each preset,
    fp32 and bf16, eager;
 3. the default budget of ``reproduce --task pusht2``: every method trained ``--budget-steps``
    steps with the default config (``small``, batch 32) by the real trainer on a collected pusht2
    store, and evaluated on ``--budget-episodes`` episodes; extrapolated to the protocol's
    15 runs x 20000 steps and 15 x 100 episodes;
 4. training samples/s with ``torch.compile`` of the per-agent stacks, fp32 and bf16 (the
-   compilation is timed on its own: ``first_s``).
+   compilation is timed on its own: ``first_s``, the first of 2 warm-up calls).
+
+fp32 and bf16 of a case run alternately, call after call (two copies of the same network), so
+their ratio is measured under the same conditions; each reports the median and the range.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -35,7 +39,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from policy_speed import infer_fn, machine_facts, make_batch, prepared_policy, timed, train_step_fn  # noqa: E402
+from policy_speed import _synchronize, infer_fn, machine_facts, make_batch, prepared_policy, train_step_fn  # noqa: E402
 
 from sheafpolicy.policy import PolicyConfig  # noqa: E402
 from sheafpolicy.train.device import resolve_device  # noqa: E402
@@ -92,19 +96,48 @@ class Check:
         os.replace(f.name, out)
 
     # -------------------------------------------------------------- the cases
-    def inference(self, preset: str, precision: str) -> dict:
-        policy = prepared_policy(preset_config(preset, "latenttom_sl"), self.device, compile=False, train=False)
-        obs = make_batch(policy.cfg, 1, self.device)["obs"]
-        result = timed(infer_fn(policy, obs, precision), self.args.repeats, self.device, warmup=2)
-        return {**result, "ms_per_control_step": round(1e3 * result["median_s"], 2)}
+    def alternating(self, calls: dict[str, Callable[[], None]]) -> dict[str, dict]:
+        """Time each of ``calls`` (2 warm-up calls each, then ``repeats`` rounds of one call each, in turn)."""
+        results = {name: {"first_s": None, "times": []} for name in calls}
+        for warmup in range(2):
+            for name, call in calls.items():
+                t = time.perf_counter()
+                call()
+                _synchronize(self.device)
+                if warmup == 0:
+                    results[name]["first_s"] = time.perf_counter() - t
+        for _ in range(self.args.repeats):
+            for name, call in calls.items():
+                t = time.perf_counter()
+                call()
+                _synchronize(self.device)
+                results[name]["times"].append(time.perf_counter() - t)
+        return {name: {"median_s": statistics.median(r["times"]), "min_s": min(r["times"]), "max_s": max(r["times"]),
+                       "first_s": r["first_s"], "repeats": self.args.repeats} for name, r in results.items()}
 
-    def training(self, preset: str, precision: str, compile: bool) -> dict:
-        policy = prepared_policy(preset_config(preset, "latenttom"), self.device, compile=compile, train=True)
-        batch = make_batch(policy.cfg, self.args.batch, self.device)
-        result = timed(train_step_fn(policy, batch, precision), self.args.repeats, self.device, warmup=2)
+    def inference(self, preset: str) -> dict:
+        calls = {}
+        for precision in ("fp32", "bf16"):
+            torch.manual_seed(0)
+            policy = prepared_policy(preset_config(preset, "latenttom_sl"), self.device, compile=False, train=False)
+            calls[precision] = infer_fn(policy, make_batch(policy.cfg, 1, self.device)["obs"], precision)
+        timing = self.alternating(calls)
+        for r in timing.values():
+            r["ms_per_control_step"] = round(1e3 * r["median_s"], 2)
+        return {**timing, "bf16_speedup": round(timing["fp32"]["median_s"] / timing["bf16"]["median_s"], 2)}
+
+    def training(self, preset: str, compile: bool) -> dict:
+        calls = {}
+        for precision in ("fp32", "bf16"):
+            torch.manual_seed(0)
+            policy = prepared_policy(preset_config(preset, "latenttom"), self.device, compile=compile, train=True)
+            calls[precision] = train_step_fn(policy, make_batch(policy.cfg, self.args.batch, self.device), precision)
         params = sum(p.numel() for p in policy.heads.parameters()) // policy.num_members
-        return {**result, "batch": self.args.batch, "samples_per_s": round(self.args.batch / result["median_s"], 1),
-                "unet_params_per_agent": params}
+        timing = self.alternating(calls)
+        for r in timing.values():
+            r["samples_per_s"] = round(self.args.batch / r["median_s"], 1)
+        return {**timing, "batch": self.args.batch, "unet_params_per_agent": params,
+                "bf16_speedup": round(timing["fp32"]["median_s"] / timing["bf16"]["median_s"], 2)}
 
     def default_budget(self) -> dict:
         """The real trainer and evaluator on a collected pusht2 store, every method, then extrapolated."""
@@ -159,37 +192,34 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(0)
     check = Check(args, device)
     for preset in args.presets:
-        for precision in ("fp32", "bf16"):
-            check.case("inference", lambda: check.inference(preset, precision), preset=preset, precision=precision)
+        check.case("inference", lambda: check.inference(preset), preset=preset)
     for preset in args.presets:
-        for precision in ("fp32", "bf16"):
-            check.case("training", lambda: check.training(preset, precision, False), preset=preset, precision=precision,
-                       compile=False)
+        check.case("training", lambda: check.training(preset, False), preset=preset, compile=False)
     if not args.skip_budget:
         check.case("default_budget", check.default_budget)
     for preset in args.presets:
-        for precision in ("fp32", "bf16"):
-            check.case("training", lambda: check.training(preset, precision, True), preset=preset, precision=precision,
-                       compile=True)
+        check.case("training", lambda: check.training(preset, True), preset=preset, compile=True)
     print(table(check.payload))
     return 0
 
 
 def table(payload: dict) -> str:
-    """Markdown: inference ms per control step and training samples/s per preset, precision, compile."""
+    """Markdown: inference ms per control step and training samples/s per preset and compile, fp32 | bf16."""
     lines = [f"device: {payload['machine']['description']} (torch {payload['machine']['torch']})", "",
-             "| case | preset | precision | compile | result | first call |", "|---|---|---|---|---|---|"]
+             "| case | preset | compile | fp32 | bf16 | bf16 speed-up | first call fp32 / bf16 |", "|---|---|---|---|---|---|---|"]
     for row in payload["cases"]:
         if row["case"] == "default_budget":
             continue
+        head = f"| {row['case']} | {row['preset']} | {row.get('compile', False)} |"
         if "skipped" in row or "error" in row:
-            result = row.get("skipped") or row["error"]
-        elif row["case"] == "inference":
-            result = f"{row['ms_per_control_step']:.1f} ms per control step"
+            lines.append(f"{head} {row.get('skipped') or row['error']} | | | |")
+            continue
+        if row["case"] == "inference":
+            cells = [f"{row[p]['ms_per_control_step']:.1f} ms" for p in ("fp32", "bf16")]
         else:
-            result = f"{row['samples_per_s']:.0f} samples/s (batch {row['batch']})"
-        first = f"{row['first_s']:.1f} s" if row.get("first_s") is not None else "-"
-        lines.append(f"| {row['case']} | {row['preset']} | {row['precision']} | {row.get('compile', False)} | {result} | {first} |")
+            cells = [f"{row[p]['samples_per_s']:.0f} samples/s" for p in ("fp32", "bf16")]
+        first = " / ".join(f"{row[p]['first_s']:.1f} s" for p in ("fp32", "bf16"))
+        lines.append(f"{head} {cells[0]} | {cells[1]} | {row['bf16_speedup']:.2f}x | {first} |")
     budget = next((r for r in payload["cases"] if r["case"] == "default_budget"), None)
     if budget and "extrapolated_hours" in budget:
         hours = budget["extrapolated_hours"]

@@ -4,13 +4,14 @@ The test starts ``main`` on 2 ranks with torch's elastic launcher (what torchrun
 
     torchrun --nproc-per-node 2 tests/ddp_job.py OUT DATASET
 
-Four trainings, each into ``OUT/<name>`` (the first ``fit`` joins the process group, the CLI leaves it):
+Four trainings and a refused one, each into ``OUT/<name>`` (the first ``fit`` joins the process group, the CLI leaves it):
 
 - ``regression``: the deterministic stand-in at global batch 8 for 5 steps (the test compares it
   with one process at batch 8);
 - ``full``: the real policy (random noise and timesteps) for 6 steps, uninterrupted;
 - ``split``: the same run stopped after step 3, then resumed by a fresh Trainer holding a fresh
   policy, with every rank's RNG scrambled first: only the checkpoint can make it equal ``full``;
+- a fresh run into ``full`` again, which every rank must refuse (rank 0 decides);
 - ``cli``: ``sheafpolicy train`` on the zarr store ``DATASET`` (what ``torchrun -m sheafpolicy
   train`` runs in each process).
 
@@ -48,6 +49,10 @@ def main(out: Path, dataset: Path) -> int:
     torch.manual_seed(1000 + rank)  # another initial policy and other RNG states on every rank
     second = Trainer(POLICY_CONFIG, tiny_policy(), SyntheticSequences(), out / "split").fit(resume=True)
     losses["split"] = first + second
+    try:  # a fresh run into a directory holding one: rank 0 refuses it, and so must every rank
+        Trainer(POLICY_CONFIG, tiny_policy(), SyntheticSequences(), out / "full").fit()
+    except FileExistsError as exc:
+        losses["refused"] = str(exc)
     status = sheafpolicy_main(["train", "--task", "pusht2", "--method", "latenttom", "--data", str(dataset),
                                "--out", str(out / "cli"), *TINY_CLI, "steps=2", "batch_size=4", "progress=false"])
     (out / f"rank{rank}.json").write_text(json.dumps({**losses, "cli_status": status}))

@@ -162,6 +162,13 @@ def test_a_resumed_two_rank_run_equals_an_uninterrupted_one(job):
         assert len(losses["full"]) == 6 and losses["split"] == losses["full"]  # float equality: bit-exact
 
 
+def test_every_rank_raises_what_rank_0_refuses(job):
+    job, _ = job
+    refused = [json.loads((job / f"rank{r}.json").read_text()).get("refused") for r in (0, 1)]
+    assert refused[0] is not None and "already holds a run" in refused[0]
+    assert refused[1] == f"rank 0: {refused[0]}"  # the same error type (FileExistsError), rank 0's message
+
+
 def test_the_train_command_runs_under_torchrun_unchanged(job):
     job, printed = job
     assert printed.count("trained latenttom on pusht2: 2 steps") == 1  # rank 0 reports, alone

@@ -71,14 +71,15 @@ def run_on_ray(jobs: list, train: Callable, evaluate: Callable, address: str | N
             ray.init(address=address, log_to_driver=True)
     try:
         gpus = _gpus_per_training(ray, jobs[0].config["device"]) if jobs else 0
+        train_task, evaluate_task = ray.remote(train), ray.remote(_evaluate_after_training)
         tasks: dict[Any, tuple[Any, str | None]] = {}
         for job in jobs:
-            trained = ray.remote(train).options(
+            trained = train_task.options(
                 num_cpus=job.config["torch_threads"], num_gpus=gpus, max_retries=RETRIES, name=f"train {job.method} seed {job.seed}"
             ).remote(job)
             tasks[trained] = (job, None)
             for evaluation in job.evaluations:
-                evaluated = ray.remote(_evaluate_after_training).options(
+                evaluated = evaluate_task.options(
                     num_cpus=evaluation.workers, num_gpus=EVALUATION_GPU_SHARE if gpus else 0, max_retries=RETRIES,
                     name=f"evaluate {job.method} seed {job.seed} {evaluation.name}",
                 ).remote(trained, evaluate, job, evaluation)

@@ -309,10 +309,9 @@ class Trainer:
         if self.dist.is_main:
             warnings.warn(f"resuming {path}, written by {len(per_rank)} process(es), on {self.dist.world_size}: the "
                           "batches are the same, the training noise is not that of an uninterrupted run", stacklevel=4)
-        if self.dist.is_main:
             restore_rng_state(per_rank[0], self.device)
-        else:
-            seed_everything(rank_seed(self.config.seed * 1_000_003 + self.step, self.dist.rank))
+        else:  # a stream of its own, which also depends on the step resumed at
+            seed_everything(rank_seed(self.config.seed + self.step, self.dist.rank))
 
     # ------------------------------------------------------------------ the loop
 
