@@ -27,7 +27,6 @@ from test_train import ACT, CON, HORIZON, N_OBS, SyntheticSequences, tiny_config
 from sheafpolicy.train import TrainConfig, Trainer, latest_checkpoint, load_checkpoint
 from sheafpolicy.train.metrics import read_metrics
 
-TESTS = Path(__file__).resolve().parent
 LAUNCH_DEADLINE_S = 180  # the launch takes ~10 s; the deadline only stops a hung one
 
 #: the real policy's run for the resume check: checkpoints after steps 3 and 6
