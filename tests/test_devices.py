@@ -154,6 +154,21 @@ def test_device_dataset_batches_are_the_dataloader_batches():
     assert not DeviceDataset.suits({"obs": {"arm0": {"ego/wrist_rgb": torch.zeros(2, 8, 8, 3, dtype=torch.uint8)}}})
 
 
+def test_image_observations_are_cropped_on_the_device():
+    from test_policy import make_batch, make_config, normalizer_data
+
+    config = make_config("latenttom", image=True)  # arm0 sees a uint8 camera image [B, T, 12, 12, 3]
+    policy = LatentToMPolicy(config)
+    batch = make_batch(config)
+    policy.fit_normalizer(normalizer_data(batch))
+    policy.to("meta")
+    assert tensors_not_on(policy, "meta") == []  # the ResNet encoder with the rest
+    on_device = to_device(batch, torch.device("meta"))
+    assert on_device["obs"]["arm0"]["con/camera_rgb"].dtype == torch.uint8  # bytes travel; floats are made there
+    # the random crop's windows are drawn and gathered on the device (a CPU index would be refused)
+    policy.compute_loss(on_device)["loss"].backward()
+
+
 # ---------------------------------------------------------------- precision and compile
 
 

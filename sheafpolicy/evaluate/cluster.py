@@ -3,13 +3,14 @@
     sheafpolicy reproduce --task pusht2 --backend ray                  # a local Ray with this machine's cores
     sheafpolicy reproduce --task pusht2 --backend ray --address auto   # the cluster this node joined (`ray start`)
 
-Each (method, seed) training is one task; each evaluation of it is one task that Ray starts once
+Each (method, seed) training is one task (:func:`~sheafpolicy.evaluate.jobs.run_training`); each
+evaluation of it is one task (:func:`~sheafpolicy.evaluate.jobs.run_evaluation`) that Ray starts once
 the training has finished. Resources: a training asks for ``torch_threads`` CPUs, plus one GPU when
 the runs compute on a GPU (``--device cuda``, or ``auto`` on a cluster that has GPUs; Ray's
 ``CUDA_VISIBLE_DEVICES`` makes it the task's ``cuda:0``); an evaluation asks for its ``workers``
-CPUs (the simulator runs on CPUs) and, on a GPU, a quarter of one. Every task calls the same
-function as the local backend on the same run directory, so the files are the same whichever
-backend wrote them, and a rerun with either resumes the other's. A task whose worker or node
+CPUs (the simulator runs on CPUs) and, on a GPU, a quarter of one. The tasks are the local
+backend's functions on the same run directories, so the files are the same whichever backend
+wrote them, and a rerun with either resumes the other's. A task whose worker or node
 dies is retried (up to :data:`RETRIES` times): a training resumes from the run's newest
 checkpoint, an evaluation starts over. Errors in a task (bad input) are raised here as raised there.
 """
@@ -17,10 +18,11 @@ checkpoint, an evaluation starts over. Errors in a task (bad input) are raised h
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
 from typing import Any
 
 from tqdm.auto import tqdm
+
+from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_evaluation, run_training
 
 __all__ = ["EVALUATION_GPU_SHARE", "RETRIES", "run_on_ray"]
 
@@ -38,9 +40,9 @@ def _import_ray():
     return ray
 
 
-def _evaluate_after_training(train_seconds: float | None, evaluate: Callable, job: Any, evaluation: Any) -> dict:
+def _evaluate_after_training(train_seconds: float | None, job: RunJob, evaluation: Evaluation) -> dict:
     """An evaluation task: Ray passes the finished training's result, so it starts after it."""
-    return evaluate(job, evaluation)
+    return run_evaluation(job, evaluation)
 
 
 def _gpus_per_training(ray: Any, device: str) -> int:
@@ -55,12 +57,12 @@ def _gpus_per_training(ray: Any, device: str) -> int:
     return 1 if device == "cuda" or (device == "auto" and gpus > 0) else 0
 
 
-def run_on_ray(jobs: list, train: Callable, evaluate: Callable, address: str | None = None) -> dict[tuple[str, int], dict]:
-    """Run ``train(job)`` and ``evaluate(job, evaluation)`` for every job as Ray tasks.
+def run_on_ray(jobs: list[RunJob], address: str | None = None) -> dict[tuple[str, int], dict[str, Any]]:
+    """The Ray backend: ``run_training(job)`` and ``run_evaluation(job, evaluation)`` of every job as Ray tasks.
 
     address: ``None`` starts a local Ray with ``os.cpu_count()`` CPUs; ``"auto"`` or ``"HOST:PORT"``
     joins a running cluster. Returns ``{(method, seed): {"train_seconds": ..., "eval": {name: summary}}}``
-    like the local backend.
+    like :func:`~sheafpolicy.evaluate.jobs.run_locally`.
     """
     ray = _import_ray()
     started = not ray.is_initialized()
@@ -71,7 +73,7 @@ def run_on_ray(jobs: list, train: Callable, evaluate: Callable, address: str | N
             ray.init(address=address, log_to_driver=True)
     try:
         gpus = _gpus_per_training(ray, jobs[0].config["device"]) if jobs else 0
-        train_task, evaluate_task = ray.remote(train), ray.remote(_evaluate_after_training)
+        train_task, evaluate_task = ray.remote(run_training), ray.remote(_evaluate_after_training)
         tasks: dict[Any, tuple[Any, str | None]] = {}
         for job in jobs:
             trained = train_task.options(
@@ -82,7 +84,7 @@ def run_on_ray(jobs: list, train: Callable, evaluate: Callable, address: str | N
                 evaluated = evaluate_task.options(
                     num_cpus=evaluation.workers, num_gpus=EVALUATION_GPU_SHARE if gpus else 0, max_retries=RETRIES,
                     name=f"evaluate {job.method} seed {job.seed} {evaluation.name}",
-                ).remote(trained, evaluate, job, evaluation)
+                ).remote(trained, job, evaluation)
                 tasks[evaluated] = (job, evaluation.name)
         done = {(job.method, job.seed): {"train_seconds": None, "eval": {e.name: None for e in job.evaluations}}
                 for job in jobs}

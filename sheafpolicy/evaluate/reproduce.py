@@ -27,11 +27,12 @@ results were keyed) cannot be checked and is evaluated again. The dataset is ext
 fewer (a store with more is refused). ``steps`` and ``seed`` belong to ``--steps`` / ``--seeds``:
 setting them in ``--config`` or an override is an error.
 
-Where it runs: ``--backend local`` (default) trains and evaluates one after the other in this
-process; ``--backend ray [--address auto|HOST:PORT]`` runs every (method, seed) training and
-every evaluation as a Ray task (``sheafpolicy.evaluate.cluster``; a local Ray with this machine's
-cores without ``--address``). Both write the same layout with the same functions, so a rerun with
-either backend resumes the other's results. ``--device`` (default auto: CUDA when present) is where
+Where it runs: the protocol is a list of jobs, one per (method, seed) with its evaluations
+(``sheafpolicy.evaluate.jobs``), handed to a backend. ``--backend local`` (default) trains and
+evaluates one after the other in this process; ``--backend ray [--address auto|HOST:PORT]`` runs
+every training and every evaluation as a Ray task (``sheafpolicy.evaluate.cluster``; a local Ray
+with this machine's cores without ``--address``). Both run the same functions on the same run
+directories, so a rerun with either backend resumes the other's results. ``--device`` (default auto: CUDA when present) is where
 every training and evaluation computes (docs/cluster.md).
 """
 
@@ -39,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import sys
 import time
@@ -50,16 +50,16 @@ from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_locally
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
-from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
+from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std
 from sheafpolicy.policy.config import METHODS
-from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
-from sheafpolicy.train.config import TrainConfig, load_config, parse_overrides, read_config_file
+from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.config import load_config, parse_overrides, read_config_file
 from sheafpolicy.train.device import check_device_name, resolve_device
 
-__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "Evaluation", "RunJob", "evaluate_job", "main", "reproduce",
-           "run_locally", "train_job"]
+__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
 
 ALL_METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
 ROBUSTNESS_METHODS = ("cdp", "nddp", "latenttom", "latenttom_sl")
@@ -74,110 +74,6 @@ SWEEPS = {
 CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
 
 
-@dataclasses.dataclass(frozen=True)
-class Evaluation:
-    """One evaluation of a run's newest checkpoint, cached in ``RUN_DIR/eval/<name>/``."""
-
-    name: str
-    episodes: int
-    workers: int
-    faults: str | None = None
-    env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
-    device: str = "auto"
-
-
-@dataclasses.dataclass(frozen=True)
-class RunJob:
-    """One (method, seed) of the protocol: its run directory, training config and evaluations."""
-
-    method: str
-    seed: int
-    run_dir: str
-    config: dict[str, Any]  # TrainConfig.to_dict()
-    evaluations: tuple[Evaluation, ...]
-
-
-def train_job(job: RunJob) -> float | None:
-    """Train (or resume, or skip) the job's run; the seconds its training took (None if unknown).
-
-    The seconds of a training done now are saved in ``RUN_DIR/train_seconds.json``."""
-    run_dir = Path(job.run_dir)
-    seconds = _train(run_dir, TrainConfig.from_dict(job.config))
-    timing_file = run_dir / "train_seconds.json"
-    if seconds:
-        atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
-    return json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None
-
-
-def evaluate_job(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
-    """Run (or read back) one evaluation of the job's run."""
-    return _evaluate(Path(job.run_dir), evaluation.name, evaluation.episodes, evaluation.workers, evaluation.faults,
-                     dict(evaluation.env_overrides), device=evaluation.device)
-
-
-def run_locally(jobs: list[RunJob]) -> dict[tuple[str, int], dict[str, Any]]:
-    """Every job in this process, one after the other: ``{(method, seed): {"train_seconds", "eval"}}``."""
-    done = {}
-    for job in jobs:
-        print(f"== {job.method} seed {job.seed}: train ({job.config['steps']} steps) -> {job.run_dir}")
-        entry = {"train_seconds": train_job(job), "eval": {}}
-        for evaluation in job.evaluations:
-            print(f"   evaluate {evaluation.name}: {evaluation.faults or 'no faults'} ({evaluation.episodes} episodes)")
-            entry["eval"][evaluation.name] = evaluate_job(job, evaluation)
-        done[job.method, job.seed] = entry
-    return done
-
-
-def _train(run_dir: Path, config: TrainConfig) -> float:
-    """Train (or resume, or skip) one run; returns the seconds spent now.
-
-    A run directory trained with another config (anything but the resumable keys) is refused.
-    """
-    from sheafpolicy.data import ReplayBuffer
-    from sheafpolicy.train.build import resolve_config
-    from sheafpolicy.train.cli import train_run
-    from sheafpolicy.train.trainer import config_changes
-
-    meta = ReplayBuffer.open(config.data).attrs
-    config = resolve_config(config, meta)
-    saved = run_dir / "config.json"
-    if saved.is_file():
-        # resolved on both sides: a config.json from before the policy section was resolved compares by its network
-        previous = resolve_config(TrainConfig.from_dict(json.loads(saved.read_text())), meta)
-        changes = config_changes(previous.to_dict(), config.to_dict())
-        if changes:
-            raise ValueError(f"{run_dir} holds a run with another config ({'; '.join(changes)}): "
-                             "remove it or use another --out")
-    done = [s for s, _ in list_checkpoints(run_dir)]
-    if done and done[-1] >= config.steps:
-        return 0.0
-    return train_run(config, run_dir, resume=saved.is_file())["seconds"]
-
-
-def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
-              env_overrides: dict | None = None, device: str = "auto") -> dict[str, Any]:
-    """Evaluate the run's newest checkpoint (or return the cached summary made with the same settings)."""
-    out = run_dir / "eval" / name
-    settings = {"episodes": episodes, "faults": faults or "none", "env": env_overrides or {}, "seed": EVAL_SEED,
-                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir))}
-    if (out / "summary.json").is_file():
-        summary = json.loads((out / "summary.json").read_text())
-        if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone
-            print(f"   {out}: an evaluation that does not name its checkpoint; evaluating again")
-        else:
-            differ = [f"{k} {summary.get(k)!r} -> {v!r}" for k, v in settings.items() if summary.get(k) != v]
-            if differ:
-                raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
-                                 "remove it or pass the settings it was made with")
-            return summary
-    rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides,
-                               device=device)
-    summary = {**settings, **summarize(rows)}
-    write_csv(rows, out / "episodes.csv")
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    return summary
-
-
 def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env_options: dict) -> list[RunJob]:
     """One job per (method, seed): the config of its training and the evaluations of its checkpoint."""
     jobs = []
@@ -185,12 +81,12 @@ def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env
         for seed in range(args.seeds):
             overrides = [f"steps={args.steps}", f"seed={seed}", f"device={args.device}", *args.overrides]
             config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
-            evaluations = [Evaluation(name, args.episodes, args.workers, env_overrides=tuple(sorted(extra.items())),
-                                      device=args.device) for name, extra in conditions.items()]
+            evaluations = [Evaluation(name, args.episodes, args.workers, env_overrides=tuple(sorted(extra.items())))
+                           for name, extra in conditions.items()]
             if args.robustness and method in ROBUSTNESS_METHODS:
                 evaluations += [
                     Evaluation(f"{sweep}_{severity}", args.robustness_episodes, args.workers, spec,
-                               tuple(sorted(env_options.items())), args.device)
+                               tuple(sorted(env_options.items())))
                     for sweep, (_, points) in SWEEPS.items() for severity, spec in points
                 ]
             jobs.append(RunJob(method, seed, str(out / method / f"seed_{seed}"), config.to_dict(), tuple(evaluations)))
@@ -274,7 +170,7 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     if args.backend == "ray":
         from sheafpolicy.evaluate.cluster import run_on_ray
 
-        done = run_on_ray(jobs, train_job, evaluate_job, address=args.address)
+        done = run_on_ray(jobs, address=args.address)
     else:
         done = run_locally(jobs)
     results: dict[str, dict[int, dict[str, Any]]] = {}
@@ -286,7 +182,10 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _write_figures(out: Path, args: argparse.Namespace, results: dict, conditions: dict, env_options: dict) -> list[Path]:
-    """Training curves, success per condition, seed 0's consensus embeddings and one rollout video."""
+    """Training curves, success per condition, seed 0's consensus embeddings and one rollout video.
+
+    The episodes behind the last two run here, on ``--device`` (with Ray, where this process's ``auto`` is)."""
+    device = args.device if args.backend == "local" else "auto"
     figures = [
         plot_training_curves({m: [out / m / f"seed_{k}" / "metrics.csv" for k in seeds] for m, seeds in results.items()},
                              out / "training_curves.png", title=f"{args.task}: training"),
@@ -296,14 +195,15 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
     for method in results:
         if method == "cdp":  # one centralized embedding: nothing to compare across agents
             continue
-        policy, env, _ = load_run(out / method / "seed_0", env_overrides=env_options)
+        policy, env, _ = load_run(out / method / "seed_0", env_overrides=env_options, device=device)
         figures.append(plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
                                           out / f"consensus_pca_{method}.png", title=f"{args.task} {method}"))
         env.close()
     method = "latenttom_sl" if "latenttom_sl" in results else next(iter(results))
     video = out / "videos" / method / "episode_000.mp4"
     if not video.is_file():
-        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=video.parent, progress=False, env_overrides=env_options)
+        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=video.parent, progress=False, env_overrides=env_options,
+                            device=device)
     return figures + [video, plot_frame_strip(video, video.with_suffix(".png"))]
 
 

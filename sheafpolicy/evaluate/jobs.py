@@ -1,0 +1,122 @@
+"""The protocol's unit of work: one (method, seed) training and the evaluations of its checkpoint.
+
+    job = RunJob("latenttom", 0, "runs/rep/latenttom/seed_0", config.to_dict(), (Evaluation("nominal", 50, 2),))
+    run_training(job)                         # train, resume or skip (finished) into job.run_dir; its seconds
+    run_evaluation(job, job.evaluations[0])   # evaluate the newest checkpoint, or read back its summary.json
+    done = run_locally(jobs)                  # the local backend: {(method, seed): {"train_seconds", "eval": {name: summary}}}
+
+A backend runs these two functions on every job and returns ``done``: :func:`run_locally` one
+job after the other in this process, :func:`sheafpolicy.evaluate.cluster.run_on_ray` as Ray
+tasks. Everything a job makes lives in its run directory (the train CLI's layout, plus
+``eval/<name>/episodes.csv`` and ``summary.json`` per evaluation, and ``train_seconds.json``),
+so whichever backend wrote a directory, either resumes it. Each result is keyed by what made
+it: a run directory by its full config (``config.json``; a different one is refused), an
+evaluation by its episodes, faults, env options, seed, weights and the checkpoint it evaluated
+(a different one is refused; a ``summary.json`` that names no checkpoint is evaluated again).
+Jobs are frozen dataclasses of plain values: Ray sends them to other nodes as they are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.report import summarize, write_csv
+from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
+from sheafpolicy.train.config import TrainConfig
+
+__all__ = ["Evaluation", "RunJob", "run_evaluation", "run_locally", "run_training"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Evaluation:
+    """One evaluation of a run's newest checkpoint, cached in ``RUN_DIR/eval/<name>/``."""
+
+    name: str
+    episodes: int
+    workers: int
+    faults: str | None = None
+    env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
+
+
+@dataclasses.dataclass(frozen=True)
+class RunJob:
+    """One (method, seed) of the protocol: its run directory, training config and evaluations.
+
+    ``config["device"]`` is where the training and the evaluations compute."""
+
+    method: str
+    seed: int
+    run_dir: str
+    config: dict[str, Any]  # TrainConfig.to_dict()
+    evaluations: tuple[Evaluation, ...]
+
+
+def run_training(job: RunJob) -> float | None:
+    """Train (or resume, or skip) the job's run; the seconds its training took (None if unknown).
+
+    A run directory holding a run with another config (anything but the resumable keys) is
+    refused. The seconds of a training done now are saved in ``RUN_DIR/train_seconds.json``.
+    """
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.train.build import resolve_config
+    from sheafpolicy.train.cli import train_run
+    from sheafpolicy.train.trainer import config_changes
+
+    run_dir, timing_file = Path(job.run_dir), Path(job.run_dir) / "train_seconds.json"
+    meta = ReplayBuffer.open(job.config["data"]).attrs
+    config = resolve_config(TrainConfig.from_dict(job.config), meta)
+    saved = run_dir / "config.json"
+    if saved.is_file():
+        # resolved on both sides: a config.json from before the policy section was resolved compares by its network
+        previous = resolve_config(TrainConfig.from_dict(json.loads(saved.read_text())), meta)
+        changes = config_changes(previous.to_dict(), config.to_dict())
+        if changes:
+            raise ValueError(f"{run_dir} holds a run with another config ({'; '.join(changes)}): "
+                             "remove it or use another --out")
+    done = [step for step, _ in list_checkpoints(run_dir)]
+    if not (done and done[-1] >= config.steps):
+        seconds = train_run(config, run_dir, resume=saved.is_file())["seconds"]
+        atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
+    return json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None
+
+
+def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
+    """Evaluate the job's newest checkpoint (or return the cached summary made with the same settings)."""
+    run_dir = Path(job.run_dir)
+    out = run_dir / "eval" / evaluation.name
+    env = dict(evaluation.env_overrides)
+    settings = {"episodes": evaluation.episodes, "faults": evaluation.faults or "none", "env": env, "seed": EVAL_SEED,
+                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir))}
+    if (out / "summary.json").is_file():
+        summary = json.loads((out / "summary.json").read_text())
+        if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone
+            print(f"   {out}: an evaluation that does not name its checkpoint; evaluating again")
+        else:
+            differ = [f"{k} {summary.get(k)!r} -> {v!r}" for k, v in settings.items() if summary.get(k) != v]
+            if differ:
+                raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
+                                 "remove it or pass the settings it was made with")
+            return summary
+    rows = evaluate_checkpoint(run_dir, evaluation.episodes, faults_spec=evaluation.faults, workers=evaluation.workers,
+                               env_overrides=env, device=job.config["device"])
+    summary = {**settings, **summarize(rows)}
+    write_csv(rows, out / "episodes.csv")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def run_locally(jobs: list[RunJob]) -> dict[tuple[str, int], dict[str, Any]]:
+    """The local backend: every job in this process, one after the other."""
+    done = {}
+    for job in jobs:
+        print(f"== {job.method} seed {job.seed}: train ({job.config['steps']} steps) -> {job.run_dir}")
+        entry = {"train_seconds": run_training(job), "eval": {}}
+        for evaluation in job.evaluations:
+            print(f"   evaluate {evaluation.name}: {evaluation.faults or 'no faults'} ({evaluation.episodes} episodes)")
+            entry["eval"][evaluation.name] = run_evaluation(job, evaluation)
+        done[job.method, job.seed] = entry
+    return done
