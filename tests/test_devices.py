@@ -14,7 +14,7 @@ import torch
 from torch import nn
 from torch.utils.data import default_collate
 
-from test_train import AGENTS, SyntheticSequences, tiny_config, tiny_policy, train_toy_run
+from test_train import AGENTS, CON, EGO, SyntheticSequences, tiny_config, tiny_policy, train_toy_run
 
 from sheafpolicy.data.device_dataset import DeviceDataset
 from sheafpolicy.graph import AgentGraph
@@ -71,7 +71,7 @@ def heterogeneous_policy() -> LatentToMPolicy:
     """Agents with different consensus stalks (the sheaf's padded layout and masks in play)."""
     config = PolicyConfig(
         method="latenttom", agents=list(AGENTS), edges=[[0, 1]],
-        obs_shapes={a: {"ego/eef": (2,), "con/state": (8,)} for a in AGENTS}, action_dims={a: 2 for a in AGENTS},
+        obs_shapes={a: {"ego/eef": (EGO,), "con/state": (CON,)} for a in AGENTS}, action_dims={a: 2 for a in AGENTS},
         horizon=4, n_obs_steps=2, n_action_steps=2, ego_dim=4, con_dim={"arm0": 4, "arm1": 6}, restriction_maps="orthogonal",
         encoder_hidden=(8,),
         down_dims=(8, 16), diffusion_step_embed_dim=8, tom_hidden=(8,), confidence_hidden=8, num_inference_steps=2,
@@ -99,11 +99,20 @@ def test_to_carries_every_tensor_and_the_policy_computes_there(method):
         assert {a: (x.device.type, tuple(x.shape)) for a, x in actions.items()} == {a: ("meta", (4, 2, 2)) for a in AGENTS}
 
 
+def test_a_rollouts_host_observations_and_noise_are_moved_to_the_policys_device():
+    # what an evaluation on a GPU does: the simulator's observations and each episode's noise are
+    # CPU tensors, batched over the lockstep episodes; the policy takes them to its device
+    policy = tiny_policy("latenttom").to("meta").eval()
+    obs = batch_of(3)["obs"]
+    noise = {a: torch.randn(3, policy.cfg.horizon, policy.cfg.action_dims[a]) for a in AGENTS}
+    actions = policy.predict_action(obs, noise=noise)
+    assert {a: (x.device.type, tuple(x.shape)) for a, x in actions.items()} == {a: ("meta", (3, 2, 2)) for a in AGENTS}
+
+
 def test_agents_with_different_stalks_compute_on_the_device():
     policy = heterogeneous_policy().to("meta")
     assert tensors_not_on(policy, "meta") == []
     batch = to_device(batch_of(), torch.device("meta"))
-    batch["obs"] = {a: {k: (x if k == "con/state" else x[..., :2]) for k, x in o.items()} for a, o in batch["obs"].items()}
     policy.compute_loss(batch)["loss"].backward()
     assert tensors_not_on(heterogeneous_policy().agent(1).to("meta"), "meta") == []  # the standalone agent module too
 
