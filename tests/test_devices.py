@@ -8,6 +8,7 @@ run only where CUDA is (they skip cleanly otherwise).
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 import torch
@@ -161,6 +162,47 @@ def test_device_dataset_batches_are_the_dataloader_batches():
     assert on_device.nbytes() == sum(t.numel() * 4 for t in torch.utils._pytree.tree_flatten(expected)[0]) * len(data) // 4
     assert DeviceDataset.suits(data[0])
     assert not DeviceDataset.suits({"obs": {"arm0": {"ego/wrist_rgb": torch.zeros(2, 8, 8, 3, dtype=torch.uint8)}}})
+
+
+class WithImages(torch.utils.data.Dataset):
+    """SyntheticSequences plus a uint8 camera image per agent (what DeviceDataset leaves to a DataLoader)."""
+
+    def __init__(self):
+        self.items = SyntheticSequences().items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int):
+        item = self.items[i]
+        obs = {a: {**o, "con/camera_rgb": torch.zeros(2, 8, 8, 3, dtype=torch.uint8)} for a, o in item["obs"].items()}
+        return {**item, "obs": obs}
+
+
+@pytest.mark.filterwarnings("ignore:'pin_memory' argument is set as true")  # the CUDA loader, built on the CPU
+def test_the_trainer_stacks_low_dim_data_on_the_device_once_and_loads_images_pinned_with_workers(tmp_path, monkeypatch):
+    import sheafpolicy.train.trainer as trainer_module
+
+    loaders, stacked = [], []
+    real_loader = trainer_module.DataLoader
+    monkeypatch.setattr(trainer_module, "DataLoader", lambda *args, **kwargs: loaders.append(kwargs) or real_loader(*args, **kwargs))
+
+    class Counted(DeviceDataset):
+        def __init__(self, *args, **kwargs):
+            stacked.append(args[1])
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(trainer_module, "DeviceDataset", Counted)
+    Trainer(tiny_config(steps=4), tiny_policy(), SyntheticSequences(), tmp_path / "lowdim").fit()
+    assert stacked == [torch.device("cpu")] and loaders == []  # stacked once; no DataLoader
+
+    trainer = Trainer(tiny_config(steps=4), tiny_policy(), WithImages(), tmp_path / "images")
+    trainer._batches()
+    assert (loaders[-1]["num_workers"], loaders[-1]["pin_memory"]) == (0, False)  # on the CPU: its cores train
+    trainer.device = torch.device("cuda")  # the loader a GPU run builds (it is not iterated here)
+    trainer._batches()
+    assert (loaders[-1]["num_workers"], loaders[-1]["pin_memory"]) == (min(4, max(os.cpu_count() - 1, 0)), True)
+    assert len(stacked) == 1  # images are not stacked
 
 
 def test_image_observations_are_cropped_on_the_device():
