@@ -1,18 +1,21 @@
-"""`reproduce --backend ray` on a local Ray with 2 CPUs (~40 s: Ray's start and its workers' imports).
+"""`reproduce --backend ray` on a local Ray with 2 CPUs (~40 s: Ray's start and its workers' imports),
+and the resources its tasks declare (a stand-in for Ray records them).
 
-Skipped when Ray is not installed (`pip install 'sheafpolicy[cluster]'`; `make test` installs it).
+The local-Ray test is skipped when Ray is not installed (`pip install 'sheafpolicy[cluster]'`;
+`make test` installs it).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 
 import pytest
 
+from sheafpolicy.evaluate import cluster
+from sheafpolicy.evaluate.jobs import Evaluation, RunJob
 from sheafpolicy.evaluate.reproduce import main as reproduce_main
-
-ray = pytest.importorskip("ray")
 
 TINY = ["--task", "pusht2", "--methods", "nddp", "latenttom", "--seeds", "1", "--episodes", "2", "--collect-episodes", "3",
         "--steps", "2", "--workers", "1", "--env-option", "max_steps=4", "batch_size=4", "policy.down_dims=8,16",
@@ -30,6 +33,7 @@ def _results(out) -> dict:
 
 @pytest.mark.slow
 def test_reproduce_on_ray_equals_the_local_backend_and_each_resumes_the_other(tmp_path):
+    ray = pytest.importorskip("ray")
     out = tmp_path / "rep"
     assert reproduce_main(["--out", str(out), *TINY]) == 0
     local = _results(out)
@@ -63,3 +67,62 @@ def test_reproduce_on_ray_equals_the_local_backend_and_each_resumes_the_other(tm
 def test_ray_backend_flags_are_checked(capsys):
     assert reproduce_main([*TINY, "--address", "auto"]) == 2
     assert "--address needs --backend ray" in capsys.readouterr().err
+
+
+class FakeRay:
+    """What run_on_ray asks of Ray, recorded: each task's options; tasks return None without running."""
+
+    def __init__(self, gpus: int):
+        self.gpus, self.tasks, self.ids = gpus, [], itertools.count()
+
+    def is_initialized(self) -> bool:
+        return True  # as if the caller had joined a cluster
+
+    def cluster_resources(self) -> dict:
+        return {"CPU": 16, **({"GPU": self.gpus} if self.gpus else {})}
+
+    def remote(self, fn):
+        fake = self
+
+        class Task:
+            def options(self, **options):
+                return type("Bound", (), {"remote": lambda _, *args: fake.submit(fn, options)})()
+
+        return Task()
+
+    def submit(self, fn, options: dict) -> int:
+        self.tasks.append((fn.__name__, options))
+        return next(self.ids)
+
+    def wait(self, waiting: list, num_returns: int):
+        return waiting[:num_returns], waiting[num_returns:]
+
+    def get(self, ref):
+        return None
+
+
+@pytest.mark.parametrize("gpus", [0, 2])
+def test_ray_tasks_declare_their_cpus_and_gpus(monkeypatch, gpus):
+    fake = FakeRay(gpus)
+    monkeypatch.setattr(cluster, "_import_ray", lambda: fake)
+    config = {"device": "auto", "torch_threads": 3}
+    evaluations = (Evaluation("nominal", 4, workers=2), Evaluation("drop_0.5", 4, workers=1, faults="arm0=drop:0.5"))
+    jobs = [RunJob(m, 0, f"runs/{m}", config, evaluations) for m in ("nddp", "latenttom")]
+    done = cluster.run_on_ray(jobs, address="auto")
+    assert set(done) == {("nddp", 0), ("latenttom", 0)}
+    options = [(name, o["num_cpus"], o["num_gpus"], o["max_retries"]) for name, o in fake.tasks]
+    train, evaluate = ("run_training", 3, min(gpus, 1), cluster.RETRIES), "_evaluate_after_training"
+    share = cluster.EVALUATION_GPU_SHARE if gpus else 0
+    assert options == 2 * [train, (evaluate, 2, share, cluster.RETRIES), (evaluate, 1, share, cluster.RETRIES)]
+
+
+@pytest.mark.parametrize(("device", "gpus", "message"), [
+    ("cuda:1", 2, "every task gets its own GPU; pass --device cuda"),
+    ("cuda", 0, "the Ray cluster has no GPU"),
+    ("mps", 0, "Ray does not schedule Apple GPUs"),
+])
+def test_ray_refuses_devices_it_cannot_schedule(monkeypatch, device, gpus, message):
+    monkeypatch.setattr(cluster, "_import_ray", lambda: FakeRay(gpus))
+    job = RunJob("nddp", 0, "runs/nddp", {"device": device, "torch_threads": 1}, ())
+    with pytest.raises(ValueError, match=message):
+        cluster.run_on_ray([job], address="auto")
