@@ -15,10 +15,11 @@ git-ignored), fetched here first:
         -d .whl -r benchmarks/gpu_wheels.txt
 
 and the whole check is one call (``carry: [".whl"]``, ``timeout_s`` 600; ``--budget-s`` leaves the
-rest of the 10 minutes to the case in flight, and every finished case is already in the JSON):
+rest of the 10 minutes to the case in flight, and every finished case is already in the JSON;
+nothing is rendered, so MuJoCo needs no OpenGL there):
 
     python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl &&
-    PYTHONPATH=/tmp/site MUJOCO_GL=egl PYTHONUNBUFFERED=1 python3 benchmarks/gpu_check.py
+    PYTHONPATH=/tmp/site MUJOCO_GL=disable PYTHONUNBUFFERED=1 python3 benchmarks/gpu_check.py
 
 Cases, in this order, each written to ``--out`` as soon as it is measured (a case that would start
 after ``--budget-s`` is recorded as skipped, one that fails as its error, one still running when
