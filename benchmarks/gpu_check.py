@@ -30,9 +30,10 @@ the process is killed as unfinished):
 2. training samples/s (one AdamW step on a batch of ``--batch``, LatentToM) for each preset,
    fp32 and bf16, eager;
 3. the default budget of ``reproduce --task pusht2``: every method trained ``--budget-steps``
-   steps with the default config (``small``, batch 32) by the real trainer on a collected pusht2
-   store, and evaluated on ``--budget-episodes`` episodes; extrapolated to the protocol's
-   15 runs x 20000 steps and 15 x 100 episodes;
+   steps with the protocol's recipe (``PROTOCOL_RECIPE``: its network, batch and task options)
+   by the real trainer on a collected pusht2 store, and evaluated on ``--budget-episodes``
+   episodes; extrapolated to the protocol's 15 runs x the recipe's steps, its demonstrations
+   and 15 x 100 episodes;
 4. training samples/s with ``torch.compile`` of the per-agent stacks, fp32 and bf16 (the
    compilation is timed on its own: ``first_s``, the first of 2 warm-up calls).
 
@@ -64,8 +65,9 @@ from sheafpolicy.policy import PolicyConfig  # noqa: E402
 from sheafpolicy.train.device import resolve_device  # noqa: E402
 
 RESULTS = (Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).resolve().parent / "results") / "gpu_check.json"
-#: the protocol's default budget (sheafpolicy reproduce's defaults on pusht2)
-PROTOCOL = {"runs": 15, "steps": 20000, "episodes_per_run": 100, "demonstrations": 200}
+#: the protocol's default budget (sheafpolicy reproduce's defaults on pusht2; steps and
+#: demonstrations are its recipe's): 5 methods x 3 seeds, 2 conditions x 50 episodes per run
+PROTOCOL = {"runs": 15, "episodes_per_run": 100}
 
 
 def preset_config(preset: str, method: str, ddim_steps: int = 10) -> PolicyConfig:
@@ -173,17 +175,21 @@ class Check:
         from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
         from sheafpolicy.evaluate.reproduce import ALL_METHODS
         from sheafpolicy.train.cli import train_run
-        from sheafpolicy.train.config import TrainConfig
+        from sheafpolicy.train.config import load_config
+        from sheafpolicy.train.recipes import PROTOCOL_RECIPE, get_recipe
 
+        recipe = get_recipe(PROTOCOL_RECIPE)
+        protocol = {**PROTOCOL, "recipe": PROTOCOL_RECIPE, "steps": recipe.steps, "demonstrations": recipe.demos}
         work = Path(tempfile.mkdtemp(prefix="gpu_check_"))
         t = time.perf_counter()
-        collect("pusht2", 20, work / "data.zarr", workers=1, options={"obs_mode": "state"})
+        collect("pusht2", 20, work / "data.zarr", workers=1, options={**recipe.env, "obs_mode": "state"})
         collect_s_per_episode = (time.perf_counter() - t) / 20
         steps, episodes, per_method = self.args.budget_steps, self.args.budget_episodes, {}
         for method in ALL_METHODS:
-            config = TrainConfig(task="pusht2", method=method, data=str(work / "data.zarr"), steps=steps,
-                                 checkpoint_every=steps, warmup_steps=min(500, steps), progress=False,
-                                 device=str(self.device))
+            config = load_config(None, [], base={
+                **recipe.train, "task": "pusht2", "method": method, "data": str(work / "data.zarr"), "steps": steps,
+                "checkpoint_every": steps, "warmup_steps": min(recipe.train["warmup_steps"], steps), "progress": False,
+                "device": str(self.device)})
             t = time.perf_counter()
             train_run(config, work / method)
             train_s = time.perf_counter() - t
@@ -191,12 +197,12 @@ class Check:
             evaluate_checkpoint(work / method, episodes, workers=1, progress=False, device=str(self.device))
             per_method[method] = {"s_per_step": train_s / steps, "s_per_episode": (time.perf_counter() - t) / episodes}
         mean = lambda key: sum(m[key] for m in per_method.values()) / len(per_method)  # noqa: E731
-        runs_per_method = PROTOCOL["runs"] // len(ALL_METHODS)
-        train_h = sum(m["s_per_step"] for m in per_method.values()) * runs_per_method * PROTOCOL["steps"] / 3600
-        eval_h = mean("s_per_episode") * PROTOCOL["runs"] * PROTOCOL["episodes_per_run"] / 3600
-        collect_h = collect_s_per_episode * PROTOCOL["demonstrations"] / 3600
+        runs_per_method = protocol["runs"] // len(ALL_METHODS)
+        train_h = sum(m["s_per_step"] for m in per_method.values()) * runs_per_method * protocol["steps"] / 3600
+        eval_h = mean("s_per_episode") * protocol["runs"] * protocol["episodes_per_run"] / 3600
+        collect_h = collect_s_per_episode * protocol["demonstrations"] / 3600
         return {"measured_steps_per_method": steps, "measured_episodes_per_method": episodes, "per_method": per_method,
-                "protocol": PROTOCOL, "extrapolated_hours": {"collect": round(collect_h, 3), "train": round(train_h, 2),
+                "protocol": protocol, "extrapolated_hours": {"collect": round(collect_h, 3), "train": round(train_h, 2),
                                                              "evaluate": round(eval_h, 2),
                                                              "total": round(collect_h + train_h + eval_h, 2)}}
 
