@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import shutil
 
 import pytest
@@ -72,11 +73,18 @@ def test_ray_backend_flags_are_checked(capsys):
 class FakeRay:
     """What run_on_ray asks of Ray, recorded: each task's options; tasks return None without running."""
 
-    def __init__(self, gpus: int):
+    def __init__(self, gpus: int, initialized: bool = True):
         self.gpus, self.tasks, self.ids = gpus, [], itertools.count()
+        self.initialized, self.calls = initialized, []
 
     def is_initialized(self) -> bool:
-        return True  # as if the caller had joined a cluster
+        return self.initialized
+
+    def init(self, **kwargs) -> None:
+        self.calls.append(("init", kwargs))
+
+    def shutdown(self) -> None:
+        self.calls.append(("shutdown", {}))
 
     def cluster_resources(self) -> dict:
         return {"CPU": 16, **({"GPU": self.gpus} if self.gpus else {})}
@@ -114,6 +122,15 @@ def test_ray_tasks_declare_their_cpus_and_gpus(monkeypatch, gpus):
     train, evaluate = ("run_training", 3, min(gpus, 1), cluster.RETRIES), "_evaluate_after_training"
     share = cluster.EVALUATION_GPU_SHARE if gpus else 0
     assert options == 2 * [train, (evaluate, 2, share, cluster.RETRIES), (evaluate, 1, share, cluster.RETRIES)]
+
+
+@pytest.mark.parametrize(("address", "init"), [(None, {"num_cpus": os.cpu_count()}), ("auto", {"address": "auto"}),
+                                               ("10.0.0.1:6379", {"address": "10.0.0.1:6379"})])
+def test_ray_starts_locally_with_the_machines_cores_or_joins_the_address(monkeypatch, address, init):
+    fake = FakeRay(0, initialized=False)
+    monkeypatch.setattr(cluster, "_import_ray", lambda: fake)
+    assert cluster.run_on_ray([], address=address) == {}
+    assert fake.calls == [("init", {**init, "log_to_driver": True}), ("shutdown", {})]  # and leaves what it started
 
 
 @pytest.mark.parametrize(("device", "gpus", "message"), [
