@@ -27,6 +27,7 @@ from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
 from sheafpolicy.policy.config import PolicyConfig
 from sheafpolicy.train.build import load_policy
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
+from sheafpolicy.train.device import resolve_device
 
 __all__ = ["EVAL_SEED", "LOCKSTEP", "EvalJob", "evaluate_checkpoint", "evaluate_jobs", "evaluate_policy"]
 
@@ -98,6 +99,7 @@ class EvalJob:
     use_ema: bool = True
     env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
     lockstep: int = LOCKSTEP  # episodes run together where exact; 1 = one at a time
+    device: str = "auto"  # where the policy runs (auto: CUDA when present); the simulator stays on the CPU
 
     @classmethod
     def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
@@ -110,7 +112,7 @@ class EvalJob:
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process, loaded on first use: (checkpoint, use_ema) -> (policy, dataset meta), and
+#: per process, loaded on first use: (checkpoint, use_ema, device) -> (policy, dataset meta), and
 #: (task and options, env_overrides) -> envs, shared by the checkpoints of one task.
 _POLICIES: dict[tuple, tuple[Any, dict]] = {}
 _ENVS: dict[tuple, list[Any]] = {}
@@ -118,9 +120,9 @@ _ENVS: dict[tuple, list[Any]] = {}
 
 def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
     """The job's policy and at least ``n_envs`` envs of its task (made on demand, kept)."""
-    key = (job.checkpoint, job.use_ema)
+    key = (job.checkpoint, job.use_ema, job.device)
     if key not in _POLICIES:
-        policy, state = load_policy(job.checkpoint, use_ema=job.use_ema)
+        policy, state = load_policy(job.checkpoint, use_ema=job.use_ema, device=job.device)
         _POLICIES[key] = (policy.eval(), state["dataset_meta"])
     policy, meta = _POLICIES[key]
     envs = _ENVS.setdefault((json.dumps([meta["task"], meta.get("options", {})], sort_keys=True), job.env_overrides), [])
@@ -143,10 +145,12 @@ def _worker_init() -> None:
 def evaluate_jobs(jobs: dict[str, EvalJob], workers: int = 1, progress: bool = True) -> dict[str, list[dict[str, Any]]]:
     """Run every job's episodes (over ``workers`` spawned processes when > 1); rows per job name.
 
-    Fault specs are checked against each checkpoint's agents before any episode runs.
+    Fault specs are checked against each checkpoint's agents, and devices against the machine,
+    before any episode runs.
     """
     tasks = []
     for name, job in jobs.items():
+        resolve_device(job.device)
         policy_config = PolicyConfig.from_dict(load_checkpoint(latest_checkpoint(job.checkpoint))[1]["policy_config"])
         faults = parse_faults(job.faults_spec, policy_config.agents)
         exact = lockstep_exact(policy_config, faults)

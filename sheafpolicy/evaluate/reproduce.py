@@ -31,6 +31,14 @@ stale numbers under new labels; a ``summary.json`` that names no checkpoint (wri
 results were keyed) cannot be checked and is evaluated again. The dataset is extended to ``--collect-episodes`` when it holds
 fewer (a store with more is refused). ``steps`` and ``seed`` belong to ``--steps`` / ``--seeds``:
 setting them in ``--config`` or an override is an error.
+
+Where it runs: the protocol is a list of jobs, one per (method, seed) with its evaluations
+(``sheafpolicy.evaluate.jobs``), handed to a backend. ``--backend local`` (default) trains and
+evaluates one after the other in this process; ``--backend ray [--address auto|HOST:PORT]`` runs
+every training and every evaluation as a Ray task (``sheafpolicy.evaluate.cluster``; a local Ray
+with this machine's cores without ``--address``). Both run the same functions on the same run
+directories, so a rerun with either backend resumes the other's results. ``--device`` (default auto: CUDA when present) is where
+every training and evaluation computes (docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -48,12 +56,14 @@ from sheafpolicy.envs.properties import wilson_interval
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
+from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_locally
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
-from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std, summarize, write_csv
+from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std
 from sheafpolicy.policy.config import MESSAGE_METHODS, METHODS
-from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
-from sheafpolicy.train.config import TrainConfig, load_config, parse_overrides, read_config_file
+from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.config import load_config, parse_overrides, read_config_file
+from sheafpolicy.train.device import check_device_name, resolve_device
 from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, get_recipe
 
 __all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
@@ -78,53 +88,24 @@ def sweeps_for(method: str) -> dict[str, tuple[str, list]]:
 CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
 
 
-def _train(run_dir: Path, config: TrainConfig) -> float:
-    """Train (or resume, or skip) one run; returns the seconds spent now.
-
-    A run directory trained with another config (anything but the resumable keys) is refused.
-    """
-    from sheafpolicy.data import ReplayBuffer
-    from sheafpolicy.train.build import resolve_config
-    from sheafpolicy.train.cli import train_run
-    from sheafpolicy.train.trainer import config_changes
-
-    meta = ReplayBuffer.open(config.data).attrs
-    config = resolve_config(config, meta)
-    saved = run_dir / "config.json"
-    if saved.is_file():
-        # resolved on both sides: a config.json from before the policy section was resolved compares by its network
-        previous = resolve_config(TrainConfig.from_dict(json.loads(saved.read_text())), meta)
-        changes = config_changes(previous.to_dict(), config.to_dict())
-        if changes:
-            raise ValueError(f"{run_dir} holds a run with another config ({'; '.join(changes)}): "
-                             "remove it or use another --out")
-    done = [s for s, _ in list_checkpoints(run_dir)]
-    if done and done[-1] >= config.steps:
-        return 0.0
-    return train_run(config, run_dir, resume=saved.is_file())["seconds"]
-
-
-def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
-              env_overrides: dict | None = None) -> dict[str, Any]:
-    """Evaluate the run's newest checkpoint (or return the cached summary made with the same settings)."""
-    out = run_dir / "eval" / name
-    settings = {"episodes": episodes, "faults": faults or "none", "env": env_overrides or {}, "seed": EVAL_SEED,
-                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir))}
-    if (out / "summary.json").is_file():
-        summary = json.loads((out / "summary.json").read_text())
-        if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone
-            print(f"   {out}: an evaluation that does not name its checkpoint; evaluating again")
-        else:
-            differ = [f"{k} {summary.get(k)!r} -> {v!r}" for k, v in settings.items() if summary.get(k) != v]
-            if differ:
-                raise ValueError(f"{out} holds an evaluation with other settings ({'; '.join(differ)}): "
-                                 "remove it or pass the settings it was made with")
-            return summary
-    rows = evaluate_checkpoint(run_dir, episodes, faults_spec=faults, workers=workers, env_overrides=env_overrides)
-    summary = {**settings, **summarize(rows)}
-    write_csv(rows, out / "episodes.csv")
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    return summary
+def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env_options: dict) -> list[RunJob]:
+    """One job per (method, seed): the config of its training and the evaluations of its checkpoint."""
+    jobs = []
+    for method in args.methods:
+        for seed in range(args.seeds):
+            overrides = [f"steps={args.steps}", f"seed={seed}", f"device={args.device}", *args.overrides]
+            base = {**get_recipe(args.recipe).train, "task": args.task, "method": method, "data": str(data)}
+            config = load_config(args.config, overrides, base=base)
+            evaluations = [Evaluation(name, args.episodes, args.workers, env_overrides=tuple(sorted(extra.items())))
+                           for name, extra in conditions.items()]
+            if args.robustness and method in ROBUSTNESS_METHODS:
+                evaluations += [
+                    Evaluation(f"{sweep}_{severity}", args.robustness_episodes, args.workers, spec,
+                               tuple(sorted(env_options.items())))
+                    for sweep, (_, points) in sweeps_for(method).items() for severity, spec in points
+                ]
+            jobs.append(RunJob(method, seed, str(out / method / f"seed_{seed}"), config.to_dict(), tuple(evaluations)))
+    return jobs
 
 
 def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
@@ -207,44 +188,36 @@ def _table(results: dict[str, dict[int, dict[str, Any]]], condition: str) -> str
 
 def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     _refuse_fixed_keys(args)
+    if args.backend == "local":
+        resolve_device(args.device)  # before any collection; a cluster's devices are checked on its nodes
+    else:
+        check_device_name(args.device, where="--device")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "dataset.zarr"
     _prepare_dataset(args, data)
     env_options = parse_env_options(args.env_option)
     conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
+    jobs = _plan(args, out, data, conditions, env_options)
+    if args.backend == "ray":
+        from sheafpolicy.evaluate.cluster import run_on_ray
+
+        done = run_on_ray(jobs, address=args.address)
+    else:
+        done = run_locally(jobs)
     results: dict[str, dict[int, dict[str, Any]]] = {}
-    for method in args.methods:
-        for seed in range(args.seeds):
-            run_dir = out / method / f"seed_{seed}"
-            overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
-            base = {**get_recipe(args.recipe).train, "task": args.task, "method": method, "data": str(data)}
-            config = load_config(args.config, overrides, base=base)
-            print(f"== {method} seed {seed}: train ({config.steps} steps) -> {run_dir}")
-            seconds = _train(run_dir, config)
-            timing_file = run_dir / "train_seconds.json"
-            if seconds:
-                atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
-            entry = {"train_seconds": json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None, "eval": {}}
-            for name, env_overrides in conditions.items():
-                print(f"   evaluate {name}: {args.episodes} episodes")
-                entry["eval"][name] = _evaluate(run_dir, name, args.episodes, args.workers, env_overrides=env_overrides)
-            if args.robustness and method in ROBUSTNESS_METHODS:
-                for sweep, (_, points) in sweeps_for(method).items():
-                    for severity, spec in points:
-                        print(f"   evaluate {sweep} {severity}: {spec} ({args.robustness_episodes} episodes)")
-                        entry["eval"][f"{sweep}_{severity}"] = _evaluate(
-                            run_dir, f"{sweep}_{severity}", args.robustness_episodes, args.workers, faults=spec,
-                            env_overrides=env_options
-                        )
-            results.setdefault(method, {})[seed] = entry
+    for job in jobs:
+        results.setdefault(job.method, {})[job.seed] = done[job.method, job.seed]
     figures = _write_figures(out, args, results, conditions, env_options)
     _write_results(out, args, results, conditions, figures)
     return results
 
 
 def _write_figures(out: Path, args: argparse.Namespace, results: dict, conditions: dict, env_options: dict) -> list[Path]:
-    """Training curves, success per condition, seed 0's consensus embeddings and one rollout video."""
+    """Training curves, success per condition, seed 0's consensus embeddings and one rollout video.
+
+    The episodes behind the last two run here, on ``--device`` (with Ray, where this process's ``auto`` is)."""
+    device = args.device if args.backend == "local" else "auto"
     figures = [
         plot_training_curves({m: [out / m / f"seed_{k}" / "metrics.csv" for k in seeds] for m, seeds in results.items()},
                              out / "training_curves.png", title=f"{args.task}: training"),
@@ -254,14 +227,15 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
     for method in results:
         if method == "cdp":  # one centralized embedding: nothing to compare across agents
             continue
-        policy, env, _ = load_run(out / method / "seed_0", env_overrides=env_options)
+        policy, env, _ = load_run(out / method / "seed_0", env_overrides=env_options, device=device)
         figures.append(plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
                                           out / f"consensus_pca_{method}.png", title=f"{args.task} {method}"))
         env.close()
     method = "latenttom_sl" if "latenttom_sl" in results else next(iter(results))
     video = out / "videos" / method / "episode_000.mp4"
     if not video.is_file():
-        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=video.parent, progress=False, env_overrides=env_options)
+        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=video.parent, progress=False, env_overrides=env_options,
+                            device=device)
     return figures + [video, plot_frame_strip(video, video.with_suffix(".png"))]
 
 
@@ -321,6 +295,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="episodes per seed and fault severity (default: --episodes)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
                         help="env option for every evaluation (e.g. max_steps=60)")
+    parser.add_argument("--device", default="auto",
+                        help="where trainings and evaluations compute: auto (CUDA when present), cpu, cuda, cuda:K, mps")
+    parser.add_argument("--backend", default="local", choices=("local", "ray"),
+                        help="local: one job after the other here; ray: every training and evaluation a Ray task")
+    parser.add_argument("--address", default=None,
+                        help="with --backend ray: the cluster to join (auto, or HOST:PORT of its head); "
+                             "default: start a local Ray with this machine's cores")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
     args = parser.parse_args(argv)
     args.argv = argv
@@ -334,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(args, name) < 1:
             print(f"sheafpolicy reproduce: error: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
+    if args.address is not None and args.backend != "ray":
+        print("sheafpolicy reproduce: error: --address needs --backend ray", file=sys.stderr)
+        return 2
     started = time.perf_counter()
     try:
         reproduce(args)
