@@ -243,3 +243,92 @@ def _as_edge_tensor(edge_index: Tensor | np.ndarray | Iterable[Sequence[int]]) -
     if any(isinstance(x, bool) or not isinstance(x, numbers.Integral) for p in pairs for x in p):
         raise ValueError("AgentGraph: node ids must be ints")
     return torch.tensor([[int(a), int(b)] for a, b in pairs], dtype=torch.long).reshape(-1, 2).T
+
+
+#: the named graph families of :func:`parse_graph` (``grid:RxC`` besides)
+GRAPH_NAMES = ("complete", "ring", "chain", "star")
+
+
+def parse_graph(spec: str, num_nodes: int) -> tuple[AgentGraph, str]:
+    """The agent graph of a command-line ``spec`` over ``num_nodes`` agents, and its canonical spec.
+
+    ``spec`` is one of ``complete | ring | chain | star`` (the builders above), ``grid:RxC``
+    (``R * C`` must be ``num_nodes``), a JSON list of pairs (``[[0, 1], [1, 2]]``), or the path of
+    a file: ``.json`` holding such a list (or ``{"edges": [...], "num_nodes": N}``), anything else
+    networkx's edge-list format (one ``u v`` pair per line, integer node ids).
+
+    The canonical spec is the name for the families and the JSON list of the canonical edges
+    otherwise (a file's contents, not its path), so a run keyed by it does not change meaning
+    when the file does.
+
+    Raises:
+        ValueError: an unknown spec, an unreadable file, or a graph over another number of agents
+            than ``num_nodes`` (the message names the count expected).
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ValueError(f"graph must be a non-empty string (one of {', '.join(GRAPH_NAMES)}, grid:RxC, a JSON edge "
+                         f"list or a file), got {spec!r}")
+    spec = spec.strip()
+    n = _positive(num_nodes, "parse_graph")
+    if spec in GRAPH_NAMES:
+        return getattr(AgentGraph, spec)(n), spec
+    if spec.startswith("grid:"):
+        rows, sep, cols = spec[5:].lower().partition("x")
+        if not (sep and rows.isdigit() and cols.isdigit() and int(rows) > 0 and int(cols) > 0):
+            raise ValueError(f"graph {spec!r}: a grid is grid:RxC with positive integers, e.g. grid:2x4")
+        if int(rows) * int(cols) != n:
+            raise ValueError(f"graph {spec!r} has {int(rows) * int(cols)} nodes; expected {n} (one per agent)")
+        return AgentGraph.grid(int(rows), int(cols)), f"grid:{int(rows)}x{int(cols)}"
+    if spec.startswith("["):
+        where = f"graph {spec!r}"
+        edges, given_nodes = _json_edges(spec, where)
+    else:
+        from pathlib import Path
+
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(f"graph {spec!r} is neither one of {', '.join(GRAPH_NAMES)}, grid:RxC, a JSON edge list "
+                             f"nor a file")
+        where = f"graph file {path}"
+        if path.suffix.lower() == ".json":
+            edges, given_nodes = _json_edges(path.read_text(), where)
+        else:
+            try:
+                g = nx.read_edgelist(path, nodetype=int, data=False)
+            except (TypeError, ValueError, IndexError) as err:
+                raise ValueError(f"{where}: not a networkx edge list of integer node ids ({err})") from None
+            edges, given_nodes = [tuple(e) for e in g.edges], None
+    if not edges and given_nodes is None:
+        raise ValueError(f"{where} has no edges; give num_nodes ({{\"edges\": [], \"num_nodes\": {n}}}) for a graph "
+                         "without edges")
+    try:
+        graph = AgentGraph(edges, num_nodes=given_nodes)
+    except ValueError as err:
+        raise ValueError(f"{where}: {err}") from None
+    if graph.num_nodes != n:
+        raise ValueError(f"{where} is a graph over {graph.num_nodes} nodes; expected {n} (one per agent)")
+    return graph, canonical_edges_spec(graph)
+
+
+def canonical_edges_spec(graph: AgentGraph) -> str:
+    """The JSON list of ``graph``'s canonical edges, e.g. ``[[0,1],[1,2]]`` (a :func:`parse_graph` spec)."""
+    import json
+
+    return json.dumps(graph.edges.T.tolist(), separators=(",", ":"))
+
+
+def _json_edges(text: str, where: str) -> tuple[list, int | None]:
+    """``(pairs, num_nodes or None)`` of a JSON edge list or ``{"edges": ..., "num_nodes": ...}``."""
+    import json
+
+    try:
+        data = json.loads(text)
+    except ValueError as err:
+        raise ValueError(f"{where}: not valid JSON ({err})") from None
+    num_nodes = None
+    if isinstance(data, dict):
+        num_nodes = data.get("num_nodes")
+        data = data.get("edges")
+    if not isinstance(data, list) or not all(isinstance(p, list) and len(p) == 2 for p in data):
+        raise ValueError(f"{where}: expected a list of [u, v] pairs (or {{\"edges\": [...], \"num_nodes\": N}})")
+    return [tuple(p) for p in data], num_nodes

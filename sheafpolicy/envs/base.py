@@ -16,12 +16,19 @@ Observation of agent ``arm{i}`` (a flat dict, see docs/architecture.md):
 With ``con_view="local"`` points and angles are expressed in the agent's base frame,
 Gaussian noise of std ``con_noise`` is added to ``con/state`` and with probability
 ``con_dropout`` per step the agent's consensus view is stale (repeats its last value).
+``con_view="partial"`` is ``"local"`` with a partial ``con/state``: each arm sees an object only
+while it is in view (:meth:`MultiArmEnv.in_view`: within the arm's reach unless the task says
+otherwise) and only its own and its graph neighbours' tool tips (``env.graph()``); a field out of
+view is zero-filled and one visibility flag (1 seen, 0 not) per field group is appended, so the
+shape never changes.
 Actions are in the same frame as the observation. Each arm has a *command* ``(x, y, z, tilt)``
 (tool-tip target and tool elevation) that its servos track; a task moves some of its components
 (``ACTUATED``). ``action_mode="delta"`` (default): an action in ``[-1, 1]`` moves the command by
 ``MAX_STEP`` per unit; ``"absolute"``: the action is the commanded components themselves (metres,
 radians). Either way the command is kept within ``COMMAND_LOW..COMMAND_HIGH`` and within
-``WINDUP`` of the measured tip (no wind-up when an arm is blocked).
+``WINDUP`` of the measured tip (no wind-up when an arm is blocked). A task with ``GRIPPER``
+has one more action component, last, the same in both modes: ``> 0.5`` closes the arm's gripper,
+``< -0.5`` opens it, anything between keeps it as it is (so ``hold_action`` keeps it too).
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ from pettingzoo import ParallelEnv
 from sheafpolicy.envs.scene import Scene, SceneSpec
 
 OBS_MODES = ("state", "rgb", "both")
-CON_VIEWS = ("shared", "local")
+CON_VIEWS = ("shared", "local", "partial")
 ACTION_MODES = ("delta", "absolute")
 
 
@@ -63,10 +70,14 @@ def check_option(name: str, value, *, integer: bool = False, low: float | None =
 @dataclass
 class Field:
     """One piece of an observed state: ``kind`` is "point2", "point3" (positions), "vector2" (a planar
-    direction or displacement: rotated into a local frame, not moved), "yaw" or "scalar"."""
+    direction or displacement: rotated into a local frame, not moved), "yaw" or "scalar".
+
+    ``group`` says what the field shows, for partial views: ``None`` (always seen, e.g. the goal),
+    ``"arm{j}"`` (arm ``j``'s tool tip) or the name of an object (seen while it is in view)."""
 
     kind: str
     value: np.ndarray | float
+    group: str | None = None
 
     def size(self) -> int:
         return {"point2": 2, "point3": 3, "vector2": 2, "yaw": 2}.get(self.kind, int(np.size(self.value)))
@@ -93,6 +104,11 @@ def express(fields: list[Field], origin: tuple[float, float, float]) -> np.ndarr
     return np.asarray(out, dtype=np.float32)
 
 
+def view_groups(fields: list[Field]) -> list[str]:
+    """The field groups a partial view can hide, in order of first appearance (one flag each)."""
+    return list(dict.fromkeys(f.group for f in fields if f.group is not None))
+
+
 def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
@@ -112,6 +128,10 @@ class MultiArmEnv(ParallelEnv):
     #: bounds of the command in the world frame (m, m, m, rad)
     COMMAND_LOW = np.array([-0.6, -0.6, 0.02, -2.4])
     COMMAND_HIGH = np.array([0.6, 0.6, 0.45, 0.3])
+    #: the action has a last gripper component (module docstring) that :meth:`set_gripper` receives
+    GRIPPER = False
+    #: the agent graph the task is meant for, a :func:`~sheafpolicy.graph.parse_graph` spec
+    GRAPH = "complete"
 
     def __init__(
         self,
@@ -135,7 +155,7 @@ class MultiArmEnv(ParallelEnv):
         con_noise = check_option("con_noise", con_noise, low=0.0)
         con_dropout = check_option("con_dropout", con_dropout, low=0.0, high=1.0, high_open=True)
         if con_view == "shared" and (con_noise > 0 or con_dropout > 0):
-            raise ValueError("con_noise / con_dropout make each agent's view differ: use con_view='local'")
+            raise ValueError("con_noise / con_dropout make each agent's view differ: use con_view='local' or 'partial'")
         image_size = check_option("image_size", image_size, integer=True, low=8, high=1024)
         max_steps = self.default_max_steps if max_steps is None else check_option(
             "max_steps", max_steps, integer=True, low=1)
@@ -168,12 +188,14 @@ class MultiArmEnv(ParallelEnv):
         self.t = 0
         self._placed = False
         self._reset_called = False
+        graph = self.graph()
+        self._neighbours = [set(graph.neighbors(i)) for i in range(self.n_arms)]
 
     task_options: dict = {}
 
     @property
     def action_dim(self) -> int:
-        return len(self.ACTUATED)
+        return len(self.ACTUATED) + int(self.GRIPPER)
 
     @property
     def config(self) -> dict:
@@ -181,10 +203,10 @@ class MultiArmEnv(ParallelEnv):
         return {**self.task_options, **self.base_options}
 
     def graph(self):
-        """The agent graph the task is meant for (default: every pair of arms shares the workspace)."""
-        from sheafpolicy.graph import AgentGraph
+        """The agent graph the task is meant for (``GRAPH``; default: every pair of arms shares the workspace)."""
+        from sheafpolicy.graph import parse_graph
 
-        return AgentGraph.complete(self.n_arms)
+        return parse_graph(self.GRAPH, self.n_arms)[0]
 
     # -- hooks for tasks ---------------------------------------------------------------
     def scene_spec(self) -> SceneSpec:
@@ -214,6 +236,20 @@ class MultiArmEnv(ParallelEnv):
     def reward(self) -> float:
         raise NotImplementedError
 
+    def set_gripper(self, arm: int, command: float) -> None:
+        """A ``GRIPPER`` task's hook: the gripper component of arm ``arm``'s action (module docstring)."""
+        raise NotImplementedError
+
+    def in_view(self, arm: int, group: str, fields: list[Field]) -> bool:
+        """Whether arm ``arm`` sees the field group ``group`` now (partial views): its own and its graph
+        neighbours' tips; an object while its first position lies within the arm's reach."""
+        if group.startswith("arm") and group[3:].isdigit():
+            j = int(group[3:])
+            return j == arm or j in self._neighbours[arm]
+        point = next(np.asarray(f.value, dtype=float) for f in fields if f.group == group and f.kind.startswith("point"))
+        g = self.scene.geometry
+        return bool(np.linalg.norm(point[:2] - self.scene.base_pose[arm, :2]) <= g.reach + g.tool)
+
     # -- commands ------------------------------------------------------------------------
     def set_command(self, arm: int, command: np.ndarray) -> None:
         """Clamp ``command (x, y, z, tilt)`` (world) to the bounds and the wind-up limit, store and send it."""
@@ -221,12 +257,20 @@ class MultiArmEnv(ParallelEnv):
         tilt = self.scene.tool_elevation(arm)
         measured = np.array([*tip, tilt])
         reach = np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
-        cmd = np.clip(np.clip(command, measured - reach, measured + reach), self.COMMAND_LOW, self.COMMAND_HIGH)
+        cmd = np.clip(np.clip(command, measured - reach, measured + reach), *self.command_bounds(arm))
         self.targets[arm] = cmd
         self.scene.command_arm(arm, cmd[:3], cmd[3])
 
+    def command_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame bounds ``(low, high)`` of arm ``arm``'s command (``COMMAND_LOW/HIGH``; a task may
+        give each arm its own reach)."""
+        return self.COMMAND_LOW, self.COMMAND_HIGH
+
     def apply_action(self, arm: int, action_world: np.ndarray) -> None:
         """Move arm ``arm``'s command by a world-frame action (already checked and clipped)."""
+        if self.GRIPPER:
+            self.set_gripper(arm, float(action_world[-1]))
+            action_world = action_world[:-1]
         cmd = self.targets[arm].copy()
         idx = list(self.ACTUATED)
         cmd[idx] = cmd[idx] + self.MAX_STEP[idx] * action_world if self.action_mode == "delta" else action_world
@@ -235,7 +279,7 @@ class MultiArmEnv(ParallelEnv):
     # -- frames --------------------------------------------------------------------------
     def frame(self, arm: int) -> tuple[float, float, float]:
         """Origin ``(x, y, yaw)`` of the frame arm ``arm`` observes and acts in."""
-        return tuple(self.scene.base_pose[arm]) if self.con_view == "local" else (0.0, 0.0, 0.0)
+        return tuple(self.scene.base_pose[arm]) if self.con_view != "shared" else (0.0, 0.0, 0.0)
 
     def _to_frame(self, arm: int, a: np.ndarray, inverse: bool) -> np.ndarray:
         """Rotate (delta) or move (absolute) the action's x, y between the world and ``arm``'s frame."""
@@ -255,19 +299,23 @@ class MultiArmEnv(ParallelEnv):
         space = self.action_space(self.possible_agents[arm])
         return self._to_frame(arm, np.clip(np.asarray(action, dtype=float), space.low, space.high), inverse=False)
 
-    def action_from_world(self, arm: int, delta_world: np.ndarray) -> np.ndarray:
+    def action_from_world(self, arm: int, delta_world: np.ndarray, gripper: float = 0.0) -> np.ndarray:
         """The action (arm's frame, this env's ``action_mode``) that moves arm ``arm``'s command by
-        ``MAX_STEP * delta_world`` (world frame, unitless, clipped to [-1, 1]): what an expert emits."""
+        ``MAX_STEP * delta_world`` (world frame, unitless, clipped to [-1, 1]): what an expert emits.
+        ``gripper`` is the last component of a ``GRIPPER`` task's action (0 keeps the gripper)."""
         delta = np.clip(np.asarray(delta_world, dtype=float), -1.0, 1.0)
         if self.action_mode == "absolute":
             idx = list(self.ACTUATED)
             delta = self.targets[arm][idx] + self.MAX_STEP[idx] * delta
+        action = self._to_frame(arm, delta, inverse=True)
+        if self.GRIPPER:
+            action = np.append(action, gripper)
         space = self.action_space(self.possible_agents[arm])
-        return np.clip(self._to_frame(arm, delta, inverse=True), space.low, space.high).astype(np.float32)
+        return np.clip(action, space.low, space.high).astype(np.float32)
 
     def hold_action(self, agent: str) -> np.ndarray:
-        """The action that keeps ``agent``'s command where it is now."""
-        return self.action_from_world(self._index(agent), np.zeros(self.action_dim))
+        """The action that keeps ``agent``'s command (and gripper) where it is now."""
+        return self.action_from_world(self._index(agent), np.zeros(len(self.ACTUATED)))
 
     # -- spaces ----------------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Dict:
@@ -283,7 +331,8 @@ class MultiArmEnv(ParallelEnv):
             spaces["ego/wrist_rgb"] = img
             spaces["con/camera_rgb"] = img
         if self.obs_mode in ("state", "both"):
-            size = sum(f.size() for f in self.con_fields())
+            fields = self.con_fields()
+            size = sum(f.size() for f in fields) + (len(view_groups(fields)) if self.con_view == "partial" else 0)
             spaces["con/state"] = gymnasium.spaces.Box(-np.inf, np.inf, (size,), np.float32)
         self._obs_spaces[agent] = gymnasium.spaces.Dict(spaces)
         return self._obs_spaces[agent]
@@ -296,10 +345,12 @@ class MultiArmEnv(ParallelEnv):
             if self.action_mode == "delta":
                 low, high = -np.ones(len(idx)), np.ones(len(idx))
             else:  # the box around the world bounds' corners, seen from the agent's frame
-                lo, hi = self.COMMAND_LOW[idx], self.COMMAND_HIGH[idx]
+                lo, hi = (bound[idx] for bound in self.command_bounds(i))
                 corners = np.array(np.meshgrid(*[[lo[k], hi[k]] for k in range(len(idx))])).reshape(len(idx), -1).T
                 local = np.array([self._to_frame(i, c, inverse=True) for c in corners])
                 low, high = local.min(0), local.max(0)
+            if self.GRIPPER:
+                low, high = np.append(low, -1.0), np.append(high, 1.0)
             self._action_spaces[agent] = gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32),
                                                               dtype=np.float32)
         return self._action_spaces[agent]
@@ -395,6 +446,13 @@ class MultiArmEnv(ParallelEnv):
         self.scene.close()
 
     # -- observation assembly ----------------------------------------------------------------
+    def _partial(self, arm: int, fields: list[Field], v: np.ndarray) -> np.ndarray:
+        """``v`` (``fields`` expressed for ``arm``) with the groups out of view zeroed, and the flags appended."""
+        groups = view_groups(fields)
+        seen = {g: self.in_view(arm, g, fields) for g in groups}
+        mask = np.concatenate([np.full(f.size(), f.group is None or seen[f.group], np.float32) for f in fields])
+        return np.concatenate([v * mask, np.array([seen[g] for g in groups], np.float32)])
+
     def _observe(self) -> dict[str, dict[str, np.ndarray]]:
         fields = self.con_fields() if self.obs_mode != "rgb" else None
         shared_img = None
@@ -409,6 +467,8 @@ class MultiArmEnv(ParallelEnv):
                 v = express(fields, self.frame(i))
                 if self.con_noise > 0:
                     v = v + self._rng.normal(0.0, self.con_noise, v.shape).astype(np.float32)
+                if self.con_view == "partial":
+                    v = self._partial(i, fields, v)
                 con["con/state"] = v
             if self.obs_mode != "state":
                 o["ego/wrist_rgb"] = self.scene.render(f"{agent}/wrist", self.image_size, self.image_size)

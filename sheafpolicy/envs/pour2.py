@@ -140,9 +140,9 @@ class Pour2Env(MultiArmEnv):
         """What a camera over the table sees: cup, its tilt, pot, where the beans are, and both tips."""
         in_cup, in_pot, _ = self.bean_shares()
         tips = self.scene.tips()
-        return [Field("point3", self.cup_pos()), Field("scalar", self.scene.tool_elevation(0)),
-                Field("point3", self.pot_pos()), Field("scalar", np.array([in_cup, in_pot])),
-                *(Field("point3", tips[i]) for i in range(self.n_arms))]
+        return [Field("point3", self.cup_pos(), "cup"), Field("scalar", self.scene.tool_elevation(0), "cup"),
+                Field("point3", self.pot_pos(), "pot"), Field("scalar", np.array([in_cup, in_pot])),
+                *(Field("point3", tips[i], f"arm{i}") for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------
     def update_metrics(self) -> None:

@@ -180,8 +180,8 @@ class PushT2Env(MultiArmEnv):
         """What a camera over the table sees: the T, the goal, the initial yaw and both tips."""
         pos, yaw = self.t_pose()
         tips = self.scene.tips()
-        return [Field("point2", pos), Field("yaw", yaw), Field("point2", self.goal), Field("yaw", self.yaw0),
-                *(Field("point2", tips[i, :2]) for i in range(self.n_arms))]
+        return [Field("point2", pos, "T"), Field("yaw", yaw, "T"), Field("point2", self.goal), Field("yaw", self.yaw0),
+                *(Field("point2", tips[i, :2], f"arm{i}") for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------
     def update_metrics(self) -> None:

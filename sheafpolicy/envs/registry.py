@@ -13,6 +13,7 @@ TASKS: dict[str, tuple[str, str, str]] = {
     "pusht2": ("sheafpolicy.envs.pusht2", "PushT2Env", "PushT2Expert"),
     "pour2": ("sheafpolicy.envs.pour2", "Pour2Env", "Pour2Expert"),
     "transport_n": ("sheafpolicy.envs.transport", "TransportEnv", "TransportExpert"),
+    "relay_n": ("sheafpolicy.envs.relay", "RelayEnv", "RelayExpert"),
 }
 
 

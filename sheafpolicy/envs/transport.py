@@ -45,6 +45,7 @@ class TransportEnv(MultiArmEnv):
     name = "transport_n"
     default_max_steps = 150
     ACTUATED = (0, 1, 2)
+    GRAPH = "ring"  # each arm touches the plate next to its two neighbours
 
     def __init__(self, n_arms: int = 4, **kwargs):
         n_arms = check_option("n_arms", n_arms, integer=True, low=3)
@@ -64,11 +65,6 @@ class TransportEnv(MultiArmEnv):
         self.plate_body = m.body("plate").id
         self.plate_qadr = m.jnt_qposadr[m.joint("plate").id]
         self.welds = [m.equality(f"grasp{i}").id for i in range(n_arms)]
-
-    def graph(self):
-        from sheafpolicy.graph import AgentGraph
-
-        return AgentGraph.ring(self.n_arms)  # each arm touches the plate next to its two neighbours
 
     def scene_spec(self) -> SceneSpec:
         ct, ca = OBJECT_BITS
@@ -144,8 +140,8 @@ class TransportEnv(MultiArmEnv):
         """What a camera over the table sees: the plate, its tilt, the goal and every arm's tip."""
         pos, yaw, tilt = self.plate_pose()
         tips = self.scene.tips()
-        return [Field("point3", pos), Field("yaw", yaw), Field("scalar", tilt), Field("point2", self.goal),
-                *(Field("point3", tips[i]) for i in range(self.n_arms))]
+        return [Field("point3", pos, "plate"), Field("yaw", yaw, "plate"), Field("scalar", tilt, "plate"),
+                Field("point2", self.goal), *(Field("point3", tips[i], f"arm{i}") for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------
     def update_metrics(self) -> None:
