@@ -7,7 +7,7 @@ stays fast and needs none of the optional extras.
 
 from importlib import import_module
 
-from sheafpolicy.graph import AgentGraph
+from sheafpolicy.graph import GRAPH_NAMES, AgentGraph, parse_graph
 from sheafpolicy.sheaf import CellularSheaf, SheafLearner
 
 __version__ = "0.1.0"
@@ -47,7 +47,7 @@ _LAZY = {
     "AgentFaults": "sheafpolicy.evaluate",
 }
 
-__all__ = ["AgentGraph", "CellularSheaf", "SheafLearner", *_LAZY]
+__all__ = ["AgentGraph", "GRAPH_NAMES", "parse_graph", "CellularSheaf", "SheafLearner", *_LAZY]
 
 
 def __getattr__(name: str):

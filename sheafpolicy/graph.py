@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+__all__ = ["AgentGraph", "GRAPH_NAMES", "parse_graph", "canonical_edges_spec", "require_connected"]
+
 
 class AgentGraph:
     r"""An undirected graph of ``N`` agents, with canonical edges.
@@ -249,13 +251,14 @@ def _as_edge_tensor(edge_index: Tensor | np.ndarray | Iterable[Sequence[int]]) -
 GRAPH_NAMES = ("complete", "ring", "chain", "star")
 
 
-def parse_graph(spec: str, num_nodes: int) -> tuple[AgentGraph, str]:
+def parse_graph(spec: str | Sequence[Sequence[int]], num_nodes: int) -> tuple[AgentGraph, str]:
     """The agent graph of a command-line ``spec`` over ``num_nodes`` agents, and its canonical spec.
 
     ``spec`` is one of ``complete | ring | chain | star`` (the builders above), ``grid:RxC``
-    (``R * C`` must be ``num_nodes``), a JSON list of pairs (``[[0, 1], [1, 2]]``), or the path of
-    a file: ``.json`` holding such a list (or ``{"edges": [...], "num_nodes": N}``), anything else
-    networkx's edge-list format (one ``u v`` pair per line, integer node ids).
+    (``R * C`` must be ``num_nodes``), JSON edges (``[[0, 1], [1, 2]]``, or
+    ``{"edges": [...], "num_nodes": N}`` for isolated agents beyond the largest id), a list of
+    pairs already read (a YAML value), or the path of a file: ``.json`` holding such JSON,
+    anything else networkx's edge-list format (one ``u v`` pair per line, integer node ids).
 
     The canonical spec is the name for the families and the JSON list of the canonical edges
     otherwise (a file's contents, not its path), so a run keyed by it does not change meaning
@@ -265,6 +268,10 @@ def parse_graph(spec: str, num_nodes: int) -> tuple[AgentGraph, str]:
         ValueError: an unknown spec, an unreadable file, or a graph over another number of agents
             than ``num_nodes`` (the message names the count expected).
     """
+    if isinstance(spec, (list, tuple)):  # an edge list already read (a YAML / JSON value)
+        import json
+
+        spec = json.dumps([list(p) if isinstance(p, (list, tuple)) else p for p in spec])
     if not isinstance(spec, str) or not spec.strip():
         raise ValueError(f"graph must be a non-empty string (one of {', '.join(GRAPH_NAMES)}, grid:RxC, a JSON edge "
                          f"list or a file), got {spec!r}")
@@ -279,7 +286,7 @@ def parse_graph(spec: str, num_nodes: int) -> tuple[AgentGraph, str]:
         if int(rows) * int(cols) != n:
             raise ValueError(f"graph {spec!r} has {int(rows) * int(cols)} nodes; expected {n} (one per agent)")
         return AgentGraph.grid(int(rows), int(cols)), f"grid:{int(rows)}x{int(cols)}"
-    if spec.startswith("["):
+    if spec.startswith(("[", "{")):
         where = f"graph {spec!r}"
         edges, given_nodes = _json_edges(spec, where)
     else:
@@ -311,10 +318,14 @@ def parse_graph(spec: str, num_nodes: int) -> tuple[AgentGraph, str]:
 
 
 def canonical_edges_spec(graph: AgentGraph) -> str:
-    """The JSON list of ``graph``'s canonical edges, e.g. ``[[0,1],[1,2]]`` (a :func:`parse_graph` spec)."""
+    """The JSON list of ``graph``'s canonical edges, e.g. ``[[0,1],[1,2]]`` (a :func:`parse_graph` spec;
+    ``{"edges": [...], "num_nodes": N}`` when the edges do not reach the last agent)."""
     import json
 
-    return json.dumps(graph.edges.T.tolist(), separators=(",", ":"))
+    edges = graph.edges.T.tolist()
+    reached = max((v for _, v in edges), default=-1) + 1
+    data = edges if reached == graph.num_nodes else {"edges": edges, "num_nodes": graph.num_nodes}
+    return json.dumps(data, separators=(",", ":"))
 
 
 def _json_edges(text: str, where: str) -> tuple[list, int | None]:
@@ -332,3 +343,15 @@ def _json_edges(text: str, where: str) -> tuple[list, int | None]:
     if not isinstance(data, list) or not all(isinstance(p, list) and len(p) == 2 for p in data):
         raise ValueError(f"{where}: expected a list of [u, v] pairs (or {{\"edges\": [...], \"num_nodes\": N}})")
     return [tuple(p) for p in data], num_nodes
+
+
+def require_connected(graph: AgentGraph, spec: str, why: str) -> None:
+    """Refuse a disconnected ``graph`` (``spec`` names it in the message; ``why`` says who needs it).
+
+    Consensus over a graph with ``K > 1`` components can only agree within each component.
+    """
+    components = graph.num_components
+    if components > 1:
+        parts = sorted(sorted(c) for c in nx.connected_components(graph.to_networkx()))
+        raise ValueError(f"graph {spec!r} over {graph.num_nodes} agents is disconnected ({components} components: "
+                         f"{parts}); {why} needs a connected graph")

@@ -8,7 +8,7 @@ demonstrations are stored (attempts continue until ``--episodes`` are stored).  
 finished episode is appended at once, so an interrupted run keeps every completed episode
 and ``--resume`` continues where it stopped, with the store's ``--seed``, ``--keep-failures``
 and task options (giving others is an error).  Task options (``--friction asymmetric``,
-``--n-arms 4``, ``--obs-mode both`` ...) are passed to ``make(task, ...)`` and stored with
+``--n-arms 4``, ``--obs-mode both``, ``--graph chain`` ...) are passed to ``make(task, ...)`` and stored with
 the expert's statistics in the store's attributes.
 
 One writer at a time: the store is locked (``<out>.lock``) while collecting. An episode is
@@ -123,6 +123,7 @@ def store_attrs(task: str, options: dict, seed: int, keep_failures: bool = False
         "task": task,
         "options": env.config,
         "agents": list(env.possible_agents),
+        "graph": env.graph_spec,  # the scene's graph (the ``graph`` task option), the default training graph
         "edges": env.graph().edges.T.tolist(),
         "con_view": env.con_view,
         "control_hz": env.control_hz,

@@ -146,6 +146,7 @@ class MultiArmEnv(ParallelEnv):
         seed: int | None = None,
         render_mode: str = "rgb_array",
         action_mode: str = "delta",
+        graph: str | None = None,
     ):
         for name, value, allowed in (("obs_mode", obs_mode, OBS_MODES), ("con_view", con_view, CON_VIEWS),
                                      ("action_mode", action_mode, ACTION_MODES), ("render_mode", render_mode,
@@ -165,13 +166,16 @@ class MultiArmEnv(ParallelEnv):
                 or not all(isinstance(v, (int, np.integer)) and 8 <= v <= 4096 for v in render_size)):
             raise ValueError(f"render_size must be (height, width) in pixels, got {render_size!r}")
         self.n_arms = check_option("n_arms", n_arms, integer=True, low=1)
+        from sheafpolicy.graph import parse_graph
+
+        self._graph, self.graph_spec = parse_graph(self.GRAPH if graph is None else graph, self.n_arms)
         self.obs_mode, self.con_view, self.action_mode = obs_mode, con_view, action_mode
         self.con_noise, self.con_dropout = con_noise, con_dropout
         self.image_size, self.render_size = image_size, tuple(int(v) for v in render_size)
         self.max_steps = max_steps
         self.base_options = dict(n_arms=self.n_arms, obs_mode=obs_mode, con_view=con_view, con_noise=con_noise,
                                  con_dropout=con_dropout, image_size=image_size, max_steps=max_steps,
-                                 action_mode=action_mode)
+                                 action_mode=action_mode, graph=self.graph_spec)
         self.render_mode = render_mode
         self.possible_agents = [f"arm{i}" for i in range(self.n_arms)]
         self.agents: list[str] = []
@@ -188,8 +192,7 @@ class MultiArmEnv(ParallelEnv):
         self.t = 0
         self._placed = False
         self._reset_called = False
-        graph = self.graph()
-        self._neighbours = [set(graph.neighbors(i)) for i in range(self.n_arms)]
+        self._neighbours = [set(self._graph.neighbors(i)) for i in range(self.n_arms)]
 
     task_options: dict = {}
 
@@ -203,10 +206,11 @@ class MultiArmEnv(ParallelEnv):
         return {**self.task_options, **self.base_options}
 
     def graph(self):
-        """The agent graph the task is meant for (``GRAPH``; default: every pair of arms shares the workspace)."""
-        from sheafpolicy.graph import parse_graph
-
-        return parse_graph(self.GRAPH, self.n_arms)[0]
+        """The scene's agent graph: the ``graph`` option (a :func:`~sheafpolicy.graph.parse_graph` spec),
+        by default the one the task is meant for (``GRAPH``; every pair of arms shares the workspace
+        unless the task says otherwise). It decides whose tips a partial view shows and is the
+        dataset's graph (``collect``), the default training graph."""
+        return self._graph
 
     # -- hooks for tasks ---------------------------------------------------------------
     def scene_spec(self) -> SceneSpec:

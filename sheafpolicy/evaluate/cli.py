@@ -52,6 +52,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="also plot the agents' consensus embeddings over episode 0 (PCA, before/after SL)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
                         help="override an env option of the dataset, e.g. friction=asymmetric or max_steps=60")
+    parser.add_argument("--graph", default=None,
+                        help="the scene's agent graph (whose tips a con_view=partial arm sees): complete, ring, chain, "
+                             "star, grid:RxC or an edge list; the policy keeps the graph it trained on "
+                             "(the same as --env-option graph=...)")
     return parser
 
 
@@ -149,6 +153,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    if args.graph is not None:
+        args.env_option.append(f"graph={args.graph}")
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")

@@ -15,8 +15,9 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from sheafpolicy.graph import AgentGraph
+from sheafpolicy.graph import AgentGraph, canonical_edges_spec, parse_graph, require_connected
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+from sheafpolicy.policy.config import CONSENSUS_METHODS
 from sheafpolicy.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, require_state
 from sheafpolicy.train.config import TrainConfig
 
@@ -30,6 +31,7 @@ __all__ = [
     "policy_window",
     "resolve_config",
     "task_fields",
+    "training_graph",
 ]
 
 #: PolicyConfig fields that the dataset and the method fix; ``policy.<field>`` cannot override them.
@@ -42,12 +44,30 @@ def policy_window(config: TrainConfig) -> dict[str, int]:
     return {k: int(config.policy.get(k, defaults[k])) for k in ("horizon", "n_obs_steps", "n_action_steps")}
 
 
-def task_fields(meta: dict[str, Any]) -> dict[str, Any]:
-    """The PolicyConfig task fields from a dataset's meta (edges: meta's, else the complete graph)."""
+def training_graph(meta: dict[str, Any], graph: str | None = None, method: str | None = None) -> tuple[AgentGraph, str]:
+    """The graph a run trains on and its canonical spec: ``graph`` (a
+    :func:`~sheafpolicy.graph.parse_graph` spec) over the dataset's agents, else the dataset's own
+    (its ``edges``, else the complete graph). A consensus ``method`` refuses a disconnected one."""
+    n = len(meta["agents"])
+    if graph is not None:
+        try:
+            result = parse_graph(graph, n)
+        except ValueError as err:
+            raise ValueError(f"{err} (the dataset has {n} agents)") from None
+    elif meta.get("edges") is not None:
+        own = AgentGraph([tuple(map(int, e)) for e in meta["edges"]], num_nodes=n)
+        result = own, meta.get("graph") or canonical_edges_spec(own)
+    else:
+        result = AgentGraph.complete(n), "complete"
+    if method in CONSENSUS_METHODS:
+        require_connected(result[0], result[1], f"method {method!r} (its consensus loss)")
+    return result
+
+
+def task_fields(meta: dict[str, Any], graph: str | None = None, method: str | None = None) -> dict[str, Any]:
+    """The PolicyConfig task fields from a dataset's meta and the training graph (:func:`training_graph`)."""
     agents = list(meta["agents"])
-    edges = meta.get("edges")
-    if edges is None:
-        edges = AgentGraph.complete(len(agents)).edges.T.tolist() if len(agents) > 1 else []
+    edges = training_graph(meta, graph, method)[0].edges.T.tolist()
     return dict(
         agents=agents,
         edges=[list(map(int, e)) for e in edges],
@@ -60,14 +80,17 @@ def policy_config(config: TrainConfig, meta: dict[str, Any]) -> PolicyConfig:
     """The ``PolicyConfig`` of ``config.method`` on the dataset described by ``meta`` (no network built)."""
     fixed = sorted(set(config.policy) & set(TASK_FIELDS))
     if fixed:
-        raise ValueError(f"policy.{fixed[0]} is set by the dataset or --method and cannot be overridden")
-    return PolicyConfig.from_preset(config.policy_preset, method=config.method, **task_fields(meta), **config.policy)
+        hint = " (choose the graph with graph=ring|chain|star|complete|grid:RxC|<edge list>)" if fixed[0] == "edges" else ""
+        raise ValueError(f"policy.{fixed[0]} is set by the dataset or --method and cannot be overridden{hint}")
+    return PolicyConfig.from_preset(config.policy_preset, method=config.method,
+                                    **task_fields(meta, config.graph, config.method), **config.policy)
 
 
 def resolve_config(config: TrainConfig, meta: dict[str, Any]) -> TrainConfig:
-    """``config`` with ``policy`` holding every non-task field of its resolved ``PolicyConfig``."""
+    """``config`` with ``policy`` holding every non-task field of its resolved ``PolicyConfig`` and
+    ``graph`` the canonical spec of the training graph."""
     resolved = {k: v for k, v in policy_config(config, meta).to_dict().items() if k not in TASK_FIELDS}
-    return config.replace(policy=resolved)
+    return config.replace(policy=resolved, graph=training_graph(meta, config.graph)[1])
 
 
 def check_consensus_step(policy: LatentToMPolicy) -> None:

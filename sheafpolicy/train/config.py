@@ -111,6 +111,11 @@ class TrainConfig:
     # The policy network: a PolicyConfig preset ("small" trains on a 2-core CPU, "paper" is the
     # authors' size) and overrides of its fields (checked against PolicyConfig).
     policy_preset: str = "small"
+    # The agent graph the policy's sheaf lives on: a :func:`~sheafpolicy.graph.parse_graph` spec
+    # (complete, ring, chain, star, grid:RxC, a JSON edge list or an edge-list file) over the
+    # dataset's agents; none = the dataset's own graph. The run's config.json records the graph
+    # used, canonical (a name, or the edge list itself).
+    graph: str | None = None
     policy: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -215,8 +215,10 @@ class Trainer:
         saved, current = TrainConfig.from_dict(state["config"]).to_dict(), self.config.to_dict()
         if "policy_config" in state and "policy_config" in self.extra_state:
             # the built networks decide: a config.json from before the policy section was written
-            # resolved names the same network by its preset and a few overrides
+            # resolved names the same network by its preset and a few overrides, and its graph
+            # (None: the dataset's) by the edges the policy config holds
             saved["policy"], current["policy"] = state["policy_config"], _plain(self.extra_state["policy_config"])
+            saved["graph"] = current["graph"] = None
         changed = config_changes(saved, current)
         if changed:
             raise ValueError(f"cannot resume {path}: the config differs in {', '.join(changed)}")
