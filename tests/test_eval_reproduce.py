@@ -60,7 +60,7 @@ def test_reproduce_extends_a_partial_dataset_and_refuses_a_larger_one(tmp_path):
 
     data = tmp_path / "dataset.zarr"
     collect("pusht2", 2, data, options={"obs_mode": "state"}, progress=False)
-    args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state")
+    args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state", task_option=[])
     _prepare_dataset(args, data)
     buf = ReplayBuffer.open(data)
     assert buf.n_episodes == 3 and buf.attrs["episode_seeds"][:2] == [0, 1]

@@ -143,3 +143,38 @@ def test_cli_collect_and_train_on_another_graph(tmp_path, capsys):
     assert train_cli.main([*args, "--out", str(tmp_path / "bad"), *tiny, "graph=grid:2x2"]) == 2
     err = capsys.readouterr().err
     assert "expected 3 (one per agent)" in err and err.count("\n") == 1
+    split = '{"edges":[[0,1]],"num_nodes":3}'
+    assert train_cli.main([*args, "--out", str(tmp_path / "split"), *tiny, f"graph={split}"]) == 2
+    err = capsys.readouterr().err
+    assert "is disconnected (2 components: [[0, 1], [2]])" in err and err.count("\n") == 1
+
+    # eval: --graph is the scene's graph (the policy keeps its own), recorded with the evaluation
+    from sheafpolicy.evaluate.cli import main as eval_main
+
+    run = tmp_path / "complete"
+    assert eval_main(["--ckpt", str(run), "--episodes", "1", "--workers", "1", "--graph", "ring",
+                      "--env-option", "max_steps=3", "--out", str(tmp_path / "ev")]) == 0
+    assert json.loads((tmp_path / "ev" / "summary.json").read_text())["env_options"]["graph"] == "ring"
+    capsys.readouterr()
+    assert eval_main(["--ckpt", str(run), "--episodes", "1", "--graph", "star:3", "--out", str(tmp_path / "ev2")]) == 2
+    err = capsys.readouterr().err
+    assert "graph 'star:3' is neither one of complete" in err and err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_reproduce_collects_the_scene_graph_and_trains_on_the_graph_given(tmp_path):
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.evaluate.reproduce import main as reproduce_main
+
+    out = tmp_path / "rep"
+    argv = ["--task", "transport_n", "--task-option", "n_arms=4", "--task-option", "graph=chain", "--out", str(out),
+            "--methods", "latenttom", "--seeds", "1", "--episodes", "1", "--collect-episodes", "1", "--steps", "1",
+            "--workers", "1", "--env-option", "max_steps=3", "batch_size=2", "policy.down_dims=8,16",
+            "policy.num_inference_steps=2", "warmup_steps=0", "progress=false", "graph=star"]
+    assert reproduce_main(argv) == 0
+    attrs = ReplayBuffer.open(out / "dataset.zarr").attrs
+    assert attrs["graph"] == "chain" and attrs["options"]["n_arms"] == 4
+    config = json.loads((out / "latenttom" / "seed_0" / "config.json").read_text())
+    assert config["graph"] == "star"
+    assert "n_arms=4, graph=chain" in (out / "results.md").read_text().splitlines()[0]
+    assert reproduce_main([a if a != "graph=star" else "graph=ring" for a in argv]) == 2  # a run keyed by its graph

@@ -27,6 +27,7 @@ from typing import Any
 from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, LOCKSTEP, evaluate_checkpoint
 from sheafpolicy.evaluate.faults import inactive_faults, parse_faults
+from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, load_state
 from sheafpolicy.train.config import load_yaml
@@ -134,7 +135,8 @@ def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path
 
 def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str, Any]:
     """What the evaluation is made of, checked before any episode: the faults against the agents and
-    the episode length (a fault that cannot act is a warning), the checkpoint and its weights."""
+    the episode length (a fault that cannot act is a warning), the env options (by making the env),
+    the checkpoint and its weights."""
     from sheafpolicy.train.build import missing_ema
 
     checkpoint = latest_checkpoint(args.ckpt)
@@ -143,6 +145,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
         raise missing_ema(checkpoint, state)
     agents = state.get("policy_config", {}).get("agents", [])
     plan = parse_faults(args.faults, agents)
+    if env_options and "dataset_meta" in state:  # a bad option (a graph over other arms, ...) fails before any episode
+        make_env_for(state["dataset_meta"], **env_options).close()
     max_steps = {**state.get("dataset_meta", {}).get("options", {}), **env_options}.get("max_steps")
     if isinstance(max_steps, int):
         for problem in inactive_faults(plan, max_steps):

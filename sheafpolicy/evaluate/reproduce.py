@@ -5,7 +5,11 @@ dataset with the same config (same backbone, data, steps), then evaluate on the 
 seeds. ``pusht2`` is evaluated twice: nominal friction and the out-of-distribution asymmetric
 friction (trained on nominal data, as in the paper). ``--robustness`` adds fault sweeps
 (freeze length, observation delay, message drop, consensus noise) for CDP, NDDP, LatentToM and
-LatentToM+SL. Layout of ``--out``::
+LatentToM+SL. ``--task-option KEY=VALUE`` sets the scene the data is collected in (``n_arms=4``,
+``graph=chain``, ``con_view=partial``: ``sheafpolicy collect``'s task options); the runs train on
+the dataset's graph unless the override ``graph=...`` (``complete | ring | chain | star | grid:RxC``
+or an edge list) names another over the same arms, which each run's ``config.json`` records.
+Layout of ``--out``::
 
     dataset.zarr                     the expert data (collected once)
     <method>/seed_<k>/               a run directory (train CLI layout)
@@ -126,7 +130,15 @@ def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
         print(f"collecting {args.collect_episodes - held} expert episodes of {args.task} -> {data} "
               f"({held} there, {args.collect_episodes} wanted)")
         collect(args.task, args.collect_episodes, data, workers=args.workers, resume=data.exists(),
-                options={"obs_mode": args.obs_mode})
+                options=_task_options(args))
+
+
+def _task_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The collection's task options: ``--obs-mode`` and every ``--task-option``."""
+    options = parse_env_options(args.task_option)
+    if "obs_mode" in options:
+        raise ValueError("--task-option obs_mode=...: use --obs-mode")
+    return {"obs_mode": args.obs_mode, **options}
 
 
 def _refuse_fixed_keys(args: argparse.Namespace) -> None:
@@ -235,8 +247,10 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
 
 def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict, figures: list[Path]) -> None:
     command = "sheafpolicy reproduce " + " ".join(args.argv)
+    scene = ", ".join(f"{k}={v}" for k, v in _task_options(args).items() if k != "obs_mode")
     lines = [f"# {args.task}: {args.seeds} seeds x {args.episodes} episodes, {args.steps} training steps, "
-             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations)", "", f"    {command}", ""]
+             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations{', ' + scene if scene else ''})",
+             "", f"    {command}", ""]
     for name in conditions:
         lines += [f"## {name}", "", "```", _table(results, name), "```", ""]
     lines += ["figures: " + ", ".join(str(f.relative_to(out)) for f in figures), ""]
@@ -268,7 +282,7 @@ def _write_results(out: Path, args: argparse.Namespace, results: dict, condition
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="sheafpolicy reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True, help="pusht2 or pour2")
+    parser.add_argument("--task", required=True, help="a registered task: pusht2, pour2, transport_n, relay_n")
     parser.add_argument("--out", default=None, help="output directory (default runs/reproduce_<task>)")
     parser.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=METHODS,
                         help=f"default: {' '.join(ALL_METHODS)} (the paper's five); also ncddp_proj, the authors' NCDDP")
@@ -277,6 +291,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--collect-episodes", type=int, default=200)
     parser.add_argument("--steps", type=int, default=20000, help="training steps per run")
     parser.add_argument("--obs-mode", default="state", choices=("state", "rgb", "both"))
+    parser.add_argument("--task-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="task option of the collected scene, e.g. n_arms=4, graph=chain or con_view=partial")
     parser.add_argument("--config", default=None, help="a config file shared by every run")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--robustness", action="store_true", help="also run the fault sweeps")
