@@ -83,6 +83,15 @@ def rows(episodes: int, seed: int) -> list[tuple]:
     for n in (4, 8):
         out.append((f"transport_split_{n}", f"transport_n, arms split between the two strategies, N = {n}", "<= 10%",
                     lambda n=n: rate_row(P.transport_split_rate(n, episodes, seed)), at_most(0.10)))
+    for n in (3, 4, 6, 8, 12, 16):
+        out.append((f"expert_relay_{n}", f"expert success, relay_n, N = {n}", ">= 95%",
+                    lambda n=n: rate_row(P.expert_rate("relay_n", episodes, seed, n_arms=n)), at_least(0.95)))
+    for n in (3, 4, 8):
+        out.append((f"relay_independent_{n}", f"relay_n expert, hand-off points drawn independently per arm, N = {n}",
+                    "<= 20% (fails >= 80%)", lambda n=n: rate_row(P.relay_independent_rate(n, episodes, seed)),
+                    at_most(0.20)))
+    out.append(("relay_one_arm_4", "relay_n, the best one-arm controller (OneArmCarrier), N = 4", "<= 5%",
+                lambda: rate_row(P.relay_one_arm_rate(4, episodes, seed)), at_most(0.05)))
     return out
 
 

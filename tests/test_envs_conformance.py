@@ -19,6 +19,11 @@ VARIANTS = [
     ("transport_n", {"n_arms": 5, "con_view": "local"}),
     ("transport_n", {"n_arms": 12}),
     ("transport_n", {"n_arms": 3, "obs_mode": "rgb", "image_size": 16, "con_view": "local"}),
+    ("transport_n", {"n_arms": 4, "con_view": "partial", "graph": "chain"}),
+    ("relay_n", {"n_arms": 3}),
+    ("relay_n", {"n_arms": 6, "con_view": "partial"}),
+    ("relay_n", {"n_arms": 4, "action_mode": "absolute", "con_view": "local", "graph": "complete"}),
+    ("relay_n", {"n_arms": 3, "obs_mode": "both", "image_size": 16, "con_view": "partial"}),
 ]
 
 
@@ -57,6 +62,10 @@ def test_action_space_is_one_seedable_object():
     ("pour2", "n_beans", 0, "n_beans"),
     ("transport_n", "n_arms", 25, "at most 24"),
     ("transport_n", "n_arms", 3.5, "n_arms"),
+    ("relay_n", "n_arms", 2, "n_arms"),
+    ("relay_n", "n_arms", 25, "at most 24"),
+    ("relay_n", "graph", "grid:2x3", "expected 4"),
+    ("relay_n", "con_view", "hidden", "con_view"),
 ])
 def test_bad_options_are_refused_by_name(task, option, value, match):
     with pytest.raises(ValueError, match=match):

@@ -18,7 +18,8 @@ from sheafpolicy.envs.base import MultiArmEnv, wrap_angle
 from sheafpolicy.envs.registry import make, make_expert, run_controller_episode
 
 __all__ = ["Rate", "wilson_interval", "controller_rate", "expert_rate", "pusht2_one_arm_rate",
-           "pusht2_without_yaw_feedback_rate", "pusht2_open_loop_yaw", "pour2_sides_rate", "transport_split_rate"]
+           "pusht2_without_yaw_feedback_rate", "pusht2_open_loop_yaw", "pour2_sides_rate", "transport_split_rate",
+           "relay_independent_rate", "relay_one_arm_rate"]
 
 
 def wilson_interval(successes: int, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -140,3 +141,18 @@ def transport_split_rate(n_arms: int, episodes: int, seed: int, **options) -> Ra
     sides = [1.0 if i < n_arms // 2 else -1.0 for i in range(n_arms)]
     env = make("transport_n", n_arms=n_arms, **options)
     return controller_rate(env, lambda s: TransportExpert(np.random.default_rng(s), sides=sides), episodes, seed)
+
+
+def relay_independent_rate(n_arms: int, episodes: int, seed: int, **options) -> Rate:
+    """The relay expert with each arm drawing its own hand-off points (giver and receiver agree by chance)."""
+    from sheafpolicy.envs.relay import RelayExpert
+
+    env = make("relay_n", n_arms=n_arms, **options)
+    return controller_rate(env, lambda s: RelayExpert(np.random.default_rng(s), independent=True), episodes, seed)
+
+
+def relay_one_arm_rate(n_arms: int, episodes: int, seed: int, **options) -> Rate:
+    """The best one-arm controller (:class:`~sheafpolicy.envs.relay.OneArmCarrier`): arm 0 carries alone."""
+    from sheafpolicy.envs.relay import OneArmCarrier
+
+    return controller_rate(make("relay_n", n_arms=n_arms, **options), lambda s: OneArmCarrier(), episodes, seed)

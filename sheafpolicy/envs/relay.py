@@ -6,7 +6,8 @@ the line. Each arm reaches only its span, ``|x - x_i| <= SPAN_HALF`` (its comman
 so neighbouring spans overlap by ``2 SPAN_HALF - SPACING`` and nothing else: the box must pass
 through every arm. The tools are level at ``CARRY_Z``, and an arm holds the box by its side face
 (south arms the south face, north arms the north one) with a gripper: closing it while the tip is
-within ``CAPTURE`` of that face welds the box to the tool (``grasp{i}``), opening it lets go.
+within ``CAPTURE`` of that face welds the box, level, to the tool (``grasp{i}``, re-aimed every
+control step so the box stays at the tip as the arm turns), opening it lets go.
 
 Each overlap ``k`` (arms ``k`` and ``k + 1``) has two equally good hand-off points, ``x`` at its
 middle ``-+HANDOFF_OFFSET`` (``handoff_points(k)``). A hand-off succeeds only when both arms act
@@ -14,12 +15,13 @@ together: the receiver must be at the point and close its gripper before the giv
 or the box falls (``dropped``, the episode ends). A receiver waiting at the other point never
 gets the box; the relay stalls (no progress of the box for ``STALL_STEPS`` steps ends the
 episode). Success: the box within ``POS_TOL`` of the goal, held by the last arm, no arm-arm
-contact. The natural agent graph is the chain (``GRAPH``): only neighbours share an overlap.
+contact; ``outcome`` names the failure otherwise. The natural agent graph is the chain
+(``GRAPH``): only neighbours share an overlap (``graph=complete`` is an option, and a wrong fit).
 
 Observations: ``ego/eef`` [5] own tip (x, y, z), gripper closed (0/1), holding the box (0/1);
 ``con/state`` [5 + 3N] box (x, y, z), goal (x, y) and every arm's tip (x, y, z). With
 ``con_view="partial"`` an arm sees the box only over its span (``+- VIEW_MARGIN``) and only its own
-and its chain neighbours' tips. Action [3]: the tip's (x, y) move (or target) and the gripper.
+and its graph neighbours' tips (the chain's by default). Action [3]: the tip's (x, y) move (or target) and the gripper.
 """
 
 from __future__ import annotations
@@ -147,23 +149,28 @@ class RelayEnv(MultiArmEnv):
             self._release(arm)
         elif self.closed[arm] and not self.holding[arm] and not self.dropped:
             tip = self.scene.data.site_xpos[self.scene.tip_ids[arm]]
-            if np.linalg.norm(tip - self.grip_point(arm, self.box_pos()[0]) - [0, 0, self.box_pos()[2] - CARRY_Z]) <= CAPTURE:
-                self._grasp(arm)
+            box = self.box_pos()
+            if np.linalg.norm(tip - self.grip_point(arm, box[0]) - [0, box[1], box[2] - CARRY_Z]) <= CAPTURE:
+                self.holding[arm] = True
+        if self.holding[arm]:
+            self._aim(arm)
 
-    def _grasp(self, arm: int) -> None:
-        """Weld the box to arm ``arm``'s tool where it is now."""
+    def _aim(self, arm: int) -> None:
+        """Weld the box, level, to arm ``arm``'s tool with its face ``GRIP_GAP`` from the tip.
+
+        The tool turns with the arm's base as the tip moves along the line; re-aiming the weld
+        every control step keeps the box at the tip (a wrist that holds it level) instead of
+        swinging it around the tool.
+        """
         m, d = self.scene.model, self.scene.data
         l4, eq = self.l4[arm], self.welds[arm]
-        rel_pos = d.xmat[l4].reshape(3, 3).T @ (d.xpos[self.box_body] - d.xpos[l4])
+        held_at = d.site_xpos[self.scene.tip_ids[arm]] - [0.0, side(arm) * (BOX_HALF + GRIP_GAP), 0.0]
+        m.eq_data[eq, :3] = 0.0
+        m.eq_data[eq, 3:6] = d.xmat[l4].reshape(3, 3).T @ (held_at - d.xpos[l4])
         inv = np.zeros(4)
         mujoco.mju_negQuat(inv, d.xquat[l4])
-        rel_quat = np.zeros(4)
-        mujoco.mju_mulQuat(rel_quat, inv, d.xquat[self.box_body])
-        m.eq_data[eq, :3] = 0.0
-        m.eq_data[eq, 3:6] = rel_pos
-        m.eq_data[eq, 6:10] = rel_quat
+        m.eq_data[eq, 6:10] = inv  # the box level: its orientation in the tool's frame is the tool's inverse
         d.eq_active[eq] = 1
-        self.holding[arm] = True
 
     def _release(self, arm: int) -> None:
         self.scene.data.eq_active[self.welds[arm]] = 0
@@ -185,9 +192,9 @@ class RelayEnv(MultiArmEnv):
             tip = self.grip_point(0, start_x) if i == 0 else self.rest_point(i, self.xs[i] + rng.uniform(-0.03, 0.03))
             self.scene.set_arm(i, tip, 0.0)
         mujoco.mj_forward(m, d)
-        self.closed[0] = True
-        self._grasp(0)  # arm 0 starts holding the box
-        self.best_x, self.progress_t = start_x, 0
+        self.closed[0] = self.holding[0] = True
+        self._aim(0)  # arm 0 starts holding the box
+        self.best_x, self.progress_t, self.handoffs = start_x, 0, 0
 
     def ego_state(self, arm: int) -> list[Field]:
         return [Field("point3", self.scene.data.site_xpos[self.scene.tip_ids[arm]].copy()),
@@ -214,8 +221,9 @@ class RelayEnv(MultiArmEnv):
         if pos[0] > self.best_x + 0.01:
             self.best_x, self.progress_t = float(pos[0]), self.t
         self.stalled = self.t - self.progress_t >= STALL_STEPS
-        self.handoffs = int(sum(pos[0] > b for b in ((self.xs[k] + self.xs[k + 1]) / 2 for k in range(self.n_arms - 1)))
-                            ) if not self.dropped else self.handoffs
+        holders = np.flatnonzero(self.holding)
+        if holders.size:  # hand-offs completed: the furthest arm that has held the box
+            self.handoffs = max(self.handoffs, int(holders.max()))
         self.progress = float(np.clip((pos[0] - self.start_x) / (self.goal[0] - self.start_x), 0.0, 1.0))
 
     def _placed_once(self) -> bool:
@@ -228,9 +236,21 @@ class RelayEnv(MultiArmEnv):
     def success(self) -> bool:
         return (self.pos_err <= POS_TOL and bool(self.holding[-1]) and not self.dropped and not self.arm_collision)
 
+    def outcome(self) -> str:
+        """``success``, ``dropped`` (let go in a gap), ``stalled`` (no progress for ``STALL_STEPS``: a
+        receiver at the other hand-off point), ``collision`` (arms touched) or ``timeout``."""
+        if self.success():
+            return "success"
+        if self.dropped:
+            return "dropped"
+        if self.arm_collision:
+            return "collision"
+        return "stalled" if self.stalled else "timeout"
+
     def metrics(self) -> dict:
         return dict(pos_err=self.pos_err, progress=self.progress, handoffs=self.handoffs, dropped=bool(self.dropped),
-                    stalled=bool(self.stalled), arm_collision=bool(self.arm_collision), success=self.success())
+                    stalled=bool(self.stalled), arm_collision=bool(self.arm_collision), outcome=self.outcome(),
+                    success=self.success())
 
     def reward(self) -> float:
         return -self.pos_err
@@ -297,4 +317,22 @@ class RelayExpert:
                 actions[f"arm{i}"] = self._move(env, i, env.grip_point(i, x), 1.0 if box_here else -1.0)
                 continue
             actions[f"arm{i}"] = self._move(env, i, env.rest_point(i, tips[i][0]), -1.0)  # done: stay clear
+        return actions
+
+
+class OneArmCarrier:
+    """The best a single arm can do: arm 0 (which starts holding the box) carries it towards the goal
+    alone, the others stay back with their grippers open. Its span ends at the first overlap."""
+
+    def reset(self, env: RelayEnv) -> None:
+        pass
+
+    def act(self, env: RelayEnv) -> dict[str, np.ndarray]:
+        tips = env.scene.tips()
+        actions = {}
+        for i in range(env.n_arms):
+            target = env.grip_point(0, env.goal[0]) if i == 0 else env.rest_point(i)
+            step = (target[:2] - tips[i][:2]) / env.MAX_STEP[:2]
+            actions[f"arm{i}"] = env.action_from_world(i, step * min(1.0, 0.8 / max(np.linalg.norm(step), 1e-9)),
+                                                       1.0 if i == 0 else -1.0)
         return actions
