@@ -167,14 +167,15 @@ def test_reproduce_collects_the_scene_graph_and_trains_on_the_graph_given(tmp_pa
     from sheafpolicy.evaluate.reproduce import main as reproduce_main
 
     out = tmp_path / "rep"
-    argv = ["--task", "transport_n", "--task-option", "n_arms=4", "--task-option", "graph=chain", "--out", str(out),
+    argv = ["--task", "transport_n", "--task-option", "n_arms=4", "--task-option", "graph=chain",
+            "--task-option", "con_view=partial", "--out", str(out),
             "--methods", "latenttom", "--seeds", "1", "--episodes", "1", "--collect-episodes", "1", "--steps", "1",
             "--workers", "1", "--env-option", "max_steps=3", "batch_size=2", "policy.down_dims=8,16",
             "policy.num_inference_steps=2", "warmup_steps=0", "progress=false", "graph=star"]
     assert reproduce_main(argv) == 0
     attrs = ReplayBuffer.open(out / "dataset.zarr").attrs
-    assert attrs["graph"] == "chain" and attrs["options"]["n_arms"] == 4
+    assert attrs["graph"] == "chain" and attrs["options"]["n_arms"] == 4 and attrs["con_view"] == "partial"
     config = json.loads((out / "latenttom" / "seed_0" / "config.json").read_text())
     assert config["graph"] == "star"
-    assert "n_arms=4, graph=chain" in (out / "results.md").read_text().splitlines()[0]
+    assert "n_arms=4, graph=chain, con_view=partial" in (out / "results.md").read_text().splitlines()[0]
     assert reproduce_main([a if a != "graph=star" else "graph=ring" for a in argv]) == 2  # a run keyed by its graph
