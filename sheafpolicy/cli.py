@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("sheafpolicy.evaluate.cli", "evaluate a trained policy with seeded rollouts"),
     "demo": ("sheafpolicy.evaluate.demo", "the main job on an embedded default"),
     "reproduce": ("sheafpolicy.evaluate.reproduce", "the paper's protocol for one task"),
+    "sweep": ("sheafpolicy.evaluate.sweep", "success and cost against the number of arms, per method and graph"),
 }
 
 

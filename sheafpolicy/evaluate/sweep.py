@@ -1,0 +1,307 @@
+"""``sheafpolicy sweep``: success and cost against the number of arms, per method, graph and maps.
+
+    sheafpolicy sweep --task relay_n --n-arms 3,4,6 --graph chain,complete --methods nddp,latenttom,latenttom_sl \\
+        --maps identity,orthogonal --seeds 2 [--steps 200 --collect-episodes 20 --episodes 20] [--out DIR] [key=value ...]
+
+For every ``N``: one expert dataset (``data/n<N>.zarr``: the task's own scene and graph, with the
+``--task-option`` s). For every cell ``(N, method, graph, maps)`` and seed: a run trained on that
+graph over the dataset's arms (``policy.restriction_maps`` = maps), evaluated on ``--episodes``
+seeded episodes, and measured:
+
+- success over seeds x episodes, with its Wilson 95% interval;
+- training: samples/s (the mean of ``metrics.csv``) and the seconds to the step budget;
+- inference: the latency of one ``predict_action`` call on a real observation (batch 1; one call
+  serves ``n_action_steps`` control steps), p50 and p99 over ``--latency-calls`` calls, in a fresh
+  process (one torch thread on the CPU) whose peak memory is reported (its peak RSS, or CUDA's
+  peak allocation);
+- messages and bytes exchanged per control step at inference (LatentToM+SL's consensus rounds:
+  ``sl_steps`` x 2E messages a call; NDDP and LatentToM exchange none).
+
+Methods without a sheaf (``cdp``, ``nddp``) ignore the graph and the maps: one cell per ``N``.
+Like ``reproduce`` (whose run layout and keys it shares) it is resumable: a finished training,
+evaluation or measurement is skipped on a rerun, and one made with other settings is refused.
+The budget is ``--steps`` with the ``small`` preset unless ``--config`` gives a recipe; the
+output says which. Layout of ``--out``::
+
+    data/n<N>.zarr                                   the expert data per N
+    n<N>/<method>/<graph>_<maps>/seed_<k>/           a run directory (nddp, cdp: n<N>/<method>/seed_<k>/)
+    .../seed_<k>/eval/nominal/summary.json           its evaluation;  .../seed_<k>/inference.json its measurement
+    results.json, results.md                         one row per cell, and the command
+    success.png, latency.png, training.png, messages.png   against N, one line per method, graph and maps
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sheafpolicy.data.errors import USER_ERRORS, report
+from sheafpolicy.envs.properties import wilson_interval
+from sheafpolicy.evaluate.evaluator import EVAL_SEED
+from sheafpolicy.evaluate.plots import save_figure
+from sheafpolicy.evaluate.report import format_table
+from sheafpolicy.evaluate.reproduce import _evaluate, _prepare_dataset, _train
+from sheafpolicy.graph import GRAPH_NAMES
+from sheafpolicy.policy.config import MAP_KINDS, METHODS
+from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint
+from sheafpolicy.train.config import load_config
+
+__all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "sweep"]
+
+#: methods with no sheaf: the graph and the maps do not change them, so they get one cell per N
+SHEAFLESS_METHODS = ("cdp", "nddp")
+
+
+def _csv(text: str, kind=str, allowed: tuple | None = None, name: str = "") -> list:
+    values = [kind(v.strip()) for v in text.split(",") if v.strip()]
+    if not values:
+        raise ValueError(f"--{name} is empty")
+    bad = [v for v in values if allowed is not None and v not in allowed]
+    if bad:
+        raise ValueError(f"--{name}: {bad[0]!r} is not one of {', '.join(allowed)}")
+    return values
+
+
+def cells(n_arms: list[int], methods: list[str], graphs: list[str], maps: list[str]) -> list[tuple[int, str, str, str]]:
+    """The grid's cells ``(N, method, graph, maps)``; a sheafless method's graph and maps are ``"-"``."""
+    out = []
+    for n in n_arms:
+        for method in methods:
+            if method in SHEAFLESS_METHODS:
+                out.append((n, method, "-", "-"))
+            else:
+                out += [(n, method, g, m) for g in graphs for m in maps]
+    return out
+
+
+def _run_dir(out: Path, cell: tuple[int, str, str, str], seed: int) -> Path:
+    n, method, graph, maps = cell
+    where = out / f"n{n}" / method
+    return (where if graph == "-" else where / f"{graph}_{maps}".replace(":", "")) / f"seed_{seed}"
+
+
+def measure_inference(run_dir: str, calls: int) -> dict[str, Any]:
+    """Latency of ``calls`` batch-1 ``predict_action`` calls on the env's first observation (after two
+    warm-up calls), the messages one call exchanges, and this process's peak memory."""
+    import resource
+
+    import torch
+
+    from sheafpolicy.evaluate.loading import load_run
+    from sheafpolicy.evaluate.rollout import stack_history
+
+    torch.set_num_threads(1)
+    policy, env, _ = load_run(run_dir)
+    obs, _ = env.reset(seed=EVAL_SEED)
+    cfg = policy.cfg
+    batch = stack_history({a: [obs[a]] * cfg.n_obs_steps for a in cfg.agents})
+    cuda = policy.device.type == "cuda"
+    times = []
+    for k in range(calls + 2):
+        policy.reset()
+        start = time.perf_counter()
+        policy.predict_action(batch)
+        if cuda:
+            torch.cuda.synchronize()
+        if k >= 2:
+            times.append(time.perf_counter() - start)
+    sent: list[int] = []
+
+    def count(_round: int, messages: dict) -> dict:
+        sent.extend(m.numel() * m.element_size() for m in messages.values())
+        return messages
+
+    policy.reset()
+    if cfg.method == "latenttom_sl":
+        policy.predict_action(batch, message_hook=count)
+    env.close()
+    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {"calls": calls, "latency_p50_ms": 1e3 * float(np.percentile(times, 50)),
+            "latency_p99_ms": 1e3 * float(np.percentile(times, 99)),
+            "messages_per_step": len(sent) / cfg.n_action_steps, "bytes_per_step": sum(sent) / cfg.n_action_steps,
+            "n_action_steps": cfg.n_action_steps, "peak_memory_mb": peak, "memory": "cuda_peak" if cuda else "peak_rss",
+            "device": str(policy.device)}
+
+
+def _measured(run_dir: Path, calls: int) -> dict[str, Any]:
+    """The run's inference measurement (cached in ``inference.json``, keyed by its checkpoint and ``calls``)."""
+    path = run_dir / "inference.json"
+    key = {"calls": calls, **checkpoint_identity(latest_checkpoint(run_dir))}
+    if path.is_file():
+        cached = json.loads(path.read_text())
+        if all(cached.get(k) == v for k, v in key.items()):
+            return cached
+    with multiprocessing.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak memory is this run's
+        result = {**key, **pool.apply(measure_inference, (str(run_dir), calls))}
+    atomic_write_text(path, json.dumps(result, indent=1) + "\n")
+    return result
+
+
+def _training(run_dir: Path) -> dict[str, float | None]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        rates = [float(r["samples_per_s"]) for r in csv.DictReader(f) if r.get("samples_per_s")]
+    timing = run_dir / "train_seconds.json"
+    return {"samples_per_s": float(np.mean(rates)) if rates else None,
+            "train_seconds": json.loads(timing.read_text())["seconds"] if timing.is_file() else None}
+
+
+def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
+    """One cell's row: success pooled over seeds (Wilson interval), the other quantities' means over seeds."""
+    n, method, graph, maps = cell
+    episodes = sum(s["episodes"] for s in seeds)
+    successes = int(round(sum(s["success"] * s["episodes"] for s in seeds)))
+    lo, hi = wilson_interval(successes, episodes)
+
+    def mean(key):
+        values = [s[key] for s in seeds if s.get(key) is not None]
+        return float(np.mean(values)) if values else None
+
+    keys = ("samples_per_s", "train_seconds", "latency_p50_ms", "latency_p99_ms", "messages_per_step",
+            "bytes_per_step", "peak_memory_mb")
+    return {"n_arms": n, "method": method, "graph": graph, "maps": maps, "seeds": len(seeds), "episodes": episodes,
+            "successes": successes, "success": successes / episodes, "success_ci95": [lo, hi],
+            **{k: mean(k) for k in keys}}
+
+
+def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for n in args.n_arms:
+        data = out / "data" / f"n{n}.zarr"
+        data.parent.mkdir(parents=True, exist_ok=True)
+        _prepare_dataset(argparse.Namespace(**{**vars(args), "task_option": [*args.task_option, f"n_arms={n}"]}), data)
+        for cell in (c for c in args.cells if c[0] == n):
+            _, method, graph, maps = cell
+            per_seed = []
+            for seed in range(args.seeds):
+                run_dir = _run_dir(out, cell, seed)
+                overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
+                if graph != "-":
+                    overrides += [f"graph={graph}", f"policy.restriction_maps={maps}"]
+                config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
+                print(f"== N={n} {method} {graph} {maps} seed {seed}: train ({config.steps} steps) -> {run_dir}")
+                seconds = _train(run_dir, config)
+                if seconds:
+                    atomic_write_text(run_dir / "train_seconds.json", json.dumps({"seconds": seconds}) + "\n")
+                summary = _evaluate(run_dir, "nominal", args.episodes, args.workers)
+                per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],
+                                 **_training(run_dir), **_measured(run_dir, args.latency_calls)})
+            rows.append(_cell_row(cell, per_seed))
+            _write_results(out, args, rows)  # after every cell: an interrupted sweep keeps what finished
+    _write_figures(out, args, rows)
+    return rows
+
+
+def _fmt(value: float | None, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> None:
+    command = "sheafpolicy sweep " + " ".join(args.argv)
+    budget = (f"the recipe in {args.config}" if args.config else
+              "the documented small budget (preset small): the 'policies that learn' recipe is not settled yet")
+    header = ["N", "method", "graph", "maps", "success [95% CI]", "train samples/s", "train s", "latency p50/p99 ms",
+              "peak MB", "msgs/step", "bytes/step"]
+    table = [[r["n_arms"], r["method"], r["graph"], r["maps"],
+              f"{r['successes']}/{r['episodes']} = {100 * r['success']:.0f}% "
+              f"[{100 * r['success_ci95'][0]:.0f}, {100 * r['success_ci95'][1]:.0f}]",
+              _fmt(r["samples_per_s"], ".0f"), _fmt(r["train_seconds"], ".0f"),
+              f"{_fmt(r['latency_p50_ms'])}/{_fmt(r['latency_p99_ms'])}", _fmt(r["peak_memory_mb"], ".0f"),
+              _fmt(r["messages_per_step"], ".2f"), _fmt(r["bytes_per_step"], ".0f")] for r in rows]
+    lines = [f"# sweep: {args.task}, {args.seeds} seeds x {args.episodes} episodes per cell, {args.steps} training "
+             f"steps, {args.collect_episodes} demonstrations per N", "", f"    {command}", "",
+             f"Budget: {budget}.", "", "```", format_table(header, table), "```", ""]
+    atomic_write_text(out / "results.md", "\n".join(lines))
+    atomic_write_text(out / "results.json", json.dumps({"command": command, "budget": budget, "rows": rows}, indent=1) + "\n")
+
+
+def _write_figures(out: Path, args: argparse.Namespace, rows: list[dict]) -> list[Path]:
+    import matplotlib.pyplot as plt
+
+    quantities = {"success": ("success", "success rate"), "latency": ("latency_p50_ms", "inference latency p50 (ms)"),
+                  "training": ("train_seconds", "seconds to the step budget"),
+                  "messages": ("messages_per_step", "messages per control step")}
+    lines: dict[str, list[dict]] = {}
+    for r in rows:
+        label = r["method"] if r["graph"] == "-" else f"{r['method']} {r['graph']} {r['maps']}"
+        lines.setdefault(label, []).append(r)
+    figures = []
+    for name, (key, ylabel) in quantities.items():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for label, points in lines.items():
+            pts = sorted((p["n_arms"], p[key]) for p in points if p[key] is not None)
+            if pts:
+                ax.plot(*zip(*pts), marker="o", label=label)
+        if name == "success":
+            for label, points in lines.items():
+                pts = sorted((p["n_arms"], *p["success_ci95"]) for p in points)
+                ax.fill_between([p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts], alpha=0.1)
+        ax.set_xlabel("arms N")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{args.task}: {ylabel} against N")
+        ax.legend(fontsize=7)
+        figures.append(save_figure(fig, out / f"{name}.png"))
+    return figures
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(prog="sheafpolicy sweep", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--task", required=True, help="transport_n or relay_n (any task with an n_arms option)")
+    parser.add_argument("--n-arms", default="3,4,6", help="comma-separated arm counts (default 3,4,6)")
+    parser.add_argument("--graph", default="chain,complete",
+                        help=f"comma-separated training graphs: {', '.join(GRAPH_NAMES)} (default chain,complete)")
+    parser.add_argument("--methods", default="nddp,latenttom,latenttom_sl", help="comma-separated methods")
+    parser.add_argument("--maps", default="identity", help=f"comma-separated restriction maps: {', '.join(MAP_KINDS)}")
+    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=2000, help="training steps per run")
+    parser.add_argument("--collect-episodes", type=int, default=100, help="demonstrations per N")
+    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per run")
+    parser.add_argument("--latency-calls", type=int, default=20, help="timed predict_action calls per run")
+    parser.add_argument("--obs-mode", default="state", choices=("state", "rgb", "both"))
+    parser.add_argument("--task-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="task option of every collected scene, e.g. con_view=partial (not n_arms: --n-arms)")
+    parser.add_argument("--config", default=None, help="a config file (the recipe) shared by every run")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default=None, help="output directory (default runs/sweep_<task>)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
+    args = parser.parse_args(argv)
+    args.argv = argv
+    args.out = args.out or f"runs/sweep_{args.task}"
+    started = time.perf_counter()
+    try:
+        for name in ("seeds", "steps", "collect_episodes", "episodes", "latency_calls"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if any(o.partition("=")[0].strip() == "n_arms" for o in args.task_option):
+            raise ValueError("--task-option n_arms=...: use --n-arms")
+        for key in ("steps", "seed", "graph", "policy.restriction_maps"):
+            if any(o.partition("=")[0].strip() == key for o in args.overrides):
+                raise ValueError(f"an override sets {key}, which the sweep sets itself")
+        args.n_arms = _csv(args.n_arms, int, name="n-arms")
+        graphs = _csv(args.graph, name="graph")
+        for g in graphs:
+            if g not in GRAPH_NAMES and not g.startswith("grid:"):
+                raise ValueError(f"--graph: {g!r} is not one of {', '.join(GRAPH_NAMES)} or grid:RxC")
+        args.cells = cells(args.n_arms, _csv(args.methods, allowed=METHODS, name="methods"), graphs,
+                           _csv(args.maps, allowed=MAP_KINDS, name="maps"))
+        rows = sweep(args)
+    except USER_ERRORS as exc:
+        return report("sweep", exc)
+    print((Path(args.out) / "results.md").read_text())
+    print(f"{len(rows)} cells done in {(time.perf_counter() - started) / 60:.1f} min: {args.out}/results.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

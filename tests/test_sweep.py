@@ -1,0 +1,60 @@
+"""`sheafpolicy sweep` on a tiny budget: the grid's cells, their measurements, resuming, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from sheafpolicy.evaluate.sweep import cells, main as sweep_main
+
+
+def test_sheafless_methods_get_one_cell_per_n():
+    grid = cells([3, 4], ["nddp", "latenttom"], ["chain", "complete"], ["identity", "orthogonal"])
+    assert len(grid) == 2 * (1 + 4) and (3, "nddp", "-", "-") in grid and (4, "latenttom", "complete", "orthogonal") in grid
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--graph", "hexagon"], "--graph: 'hexagon' is not one of complete"),
+    (["--methods", "nddp,tom"], "--methods: 'tom' is not one of"),
+    (["--maps", "rotation"], "--maps: 'rotation' is not one of"),
+    (["--task-option", "n_arms=5"], "use --n-arms"),
+    (["graph=ring"], "an override sets graph, which the sweep sets itself"),
+    (["--seeds", "0"], "--seeds must be >= 1"),
+])
+def test_bad_sweeps_are_refused_in_one_line(tmp_path, capsys, extra, message):
+    assert sweep_main(["--task", "relay_n", "--out", str(tmp_path / "s"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["--task", "relay_n", "--n-arms", "3", "--graph", "chain,complete", "--methods", "nddp,latenttom_sl",
+            "--seeds", "1", "--steps", "2", "--collect-episodes", "1", "--episodes", "1", "--latency-calls", "3",
+            "--workers", "1", "--out", str(out), "batch_size=2", "warmup_steps=0", "progress=false",
+            "policy.down_dims=8,16", "policy.num_inference_steps=2", "policy.sl_steps=2", "policy.n_action_steps=4"]
+    assert sweep_main(argv) == 0
+    rows = {(r["method"], r["graph"]): r for r in json.loads((out / "results.json").read_text())["rows"]}
+    assert set(rows) == {("nddp", "-"), ("latenttom_sl", "chain"), ("latenttom_sl", "complete")}
+    assert rows["nddp", "-"]["messages_per_step"] == 0
+    # 2 rounds x 2E directed messages a call, over 4 control steps: E = 2 on a chain of 3, 3 on the complete graph
+    assert rows["latenttom_sl", "chain"]["messages_per_step"] == 2 * 4 / 4
+    assert rows["latenttom_sl", "complete"]["messages_per_step"] == 2 * 6 / 4
+    for r in rows.values():
+        assert r["episodes"] == 1 and 0 <= r["success_ci95"][0] <= r["success"] <= r["success_ci95"][1] <= 1
+        assert r["latency_p50_ms"] > 0 and r["latency_p99_ms"] >= r["latency_p50_ms"] and r["peak_memory_mb"] > 0
+        assert r["train_seconds"] > 0
+    run = out / "n3" / "latenttom_sl" / "complete_identity" / "seed_0"
+    assert json.loads((run / "config.json").read_text())["graph"] == "complete"
+    assert json.loads((run / "config.json").read_text())["policy"]["restriction_maps"] == "identity"
+    assert "small budget" in (out / "results.md").read_text()
+    for figure in ("success.png", "latency.png", "training.png", "messages.png"):
+        assert (out / figure).stat().st_size > 0
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.name in ("manifest.json", "inference.json", "summary.json")}
+    assert sweep_main(argv) == 0  # everything is cached
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    capsys.readouterr()
+    assert sweep_main([*argv[:-1], "policy.n_action_steps=2"]) == 2  # another config in the same --out
+    assert "holds a run with another config" in capsys.readouterr().err
