@@ -21,6 +21,7 @@ _LAZY = {
     "PolicyConfig": "sheafpolicy.policy.config",
     "METHODS": "sheafpolicy.policy.config",
     "LatentToMPolicy": "sheafpolicy.policy.policy",
+    "observation_batch": "sheafpolicy.policy.observations",
     "AgentPolicy": "sheafpolicy.policy.agent",
     "make": "sheafpolicy.envs",
     "make_expert": "sheafpolicy.envs",

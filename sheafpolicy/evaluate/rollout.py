@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from sheafpolicy.evaluate.faults import AgentFaults, FaultInjector, format_faults
+from sheafpolicy.policy.observations import observation_batch
 
 __all__ = ["EpisodeRun", "hold_action", "lockstep_exact", "message_hook", "outcome_class", "run_episode", "run_episodes",
            "stack_history"]
@@ -59,12 +60,9 @@ def outcome_class(metrics: dict[str, Any]) -> str:
 
 def stack_history(history: dict[str, deque]) -> dict[str, dict[str, torch.Tensor]]:
     """``{agent: deque of obs dicts}`` -> ``{agent: {key: [1, n_obs_steps, ...]}}`` (images stay uint8)."""
-    batch = {}
-    for agent, frames in history.items():
-        batch[agent] = {
-            key: torch.from_numpy(np.stack([frame[key] for frame in frames]))[None] for key in frames[0]
-        }
-    return batch
+    agents = list(history)
+    steps = len(history[agents[0]])
+    return observation_batch([{a: history[a][t] for a in agents} for t in range(steps)])
 
 
 class EpisodeRun:

@@ -96,13 +96,13 @@ def measure_inference(run_dir: str, calls: int) -> dict[str, Any]:
     import torch
 
     from sheafpolicy.evaluate.loading import load_run
-    from sheafpolicy.evaluate.rollout import stack_history
+    from sheafpolicy.policy import observation_batch
 
     torch.set_num_threads(1)
     policy, env, _ = load_run(run_dir)
     obs, _ = env.reset(seed=EVAL_SEED)
     cfg = policy.cfg
-    batch = stack_history({a: [obs[a]] * cfg.n_obs_steps for a in cfg.agents})
+    batch = observation_batch([obs], cfg.n_obs_steps)
     cuda = policy.device.type == "cuda"
     times = []
     for k in range(calls + 2):

@@ -17,7 +17,7 @@ from torch import Tensor
 from sheafpolicy.nn.encoders import crop_images
 from sheafpolicy.nn.normalizer import Normalizer, is_image_key
 
-__all__ = ["image_hw", "crop_size", "prepare_observation", "member_lowdim_keys", "lowdim_condition"]
+__all__ = ["image_hw", "crop_size", "observation_batch", "prepare_observation", "member_lowdim_keys", "lowdim_condition"]
 
 
 def image_hw(shape: tuple[int, ...]) -> tuple[int, int]:
@@ -28,6 +28,23 @@ def image_hw(shape: tuple[int, ...]) -> tuple[int, int]:
 def crop_size(shape: tuple[int, ...], fraction: float) -> tuple[int, int]:
     h, w = image_hw(shape)
     return max(1, round(h * fraction)), max(1, round(w * fraction))
+
+
+def observation_batch(history, n_obs_steps: int | None = None) -> dict[str, dict[str, Tensor]]:
+    """The ``predict_action`` batch of one episode: ``history`` is the env's observations
+    ``[{agent: {key: array}}, ...]`` (what ``reset`` / ``step`` return), oldest first; returns
+    ``{agent: {key: [1, T, ...]}}`` (images stay uint8). ``n_obs_steps`` keeps the newest ``T`` and,
+    like the sampler, repeats the oldest frame when the episode has fewer.
+    """
+    frames = list(history)
+    if not frames or not all(isinstance(f, Mapping) for f in frames):
+        raise ValueError("observation_batch: history must be a non-empty list of env observations {agent: {key: array}}")
+    if n_obs_steps is not None:
+        if n_obs_steps < 1:
+            raise ValueError(f"observation_batch: n_obs_steps must be >= 1, got {n_obs_steps}")
+        frames = [frames[0]] * max(0, n_obs_steps - len(frames)) + frames[-n_obs_steps:]
+    return {agent: {key: torch.from_numpy(np.stack([np.asarray(f[agent][key]) for f in frames]))[None]
+                    for key in frames[0][agent]} for agent in frames[0]}
 
 
 def _as_tensor(x, key: str) -> Tensor:
@@ -61,7 +78,8 @@ def prepare_observation(
         if device is not None:
             x = x.to(device)
         if x.ndim != (5 if is_image_key(key) else 3):
-            raise ValueError(f"observation {prefix}/{key} must be [B, T, ...] with shape {shape} per frame, got {tuple(x.shape)}")
+            raise ValueError(f"observation {prefix}/{key} must be [B, T, ...] with shape {shape} per frame, got "
+                             f"{tuple(x.shape)} (observation_batch(history) stacks an env's observations into one)")
         if x.shape[1] < n_obs_steps:
             raise ValueError(f"observation {prefix}/{key} has {x.shape[1]} steps, the policy needs n_obs_steps={n_obs_steps}")
         x = x[:, :n_obs_steps]
