@@ -42,6 +42,7 @@ _LAZY = {
     "load_checkpoint": "sheafpolicy.train",
     "CheckpointError": "sheafpolicy.train",
     "TrainingInterrupted": "sheafpolicy.train",
+    "train_run": "sheafpolicy.train",
     "evaluate_checkpoint": "sheafpolicy.evaluate",
     "evaluate_policy": "sheafpolicy.evaluate",
     "parse_faults": "sheafpolicy.evaluate",

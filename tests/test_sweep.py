@@ -58,3 +58,15 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert sweep_main([*argv[:-1], "policy.n_action_steps=2"]) == 2  # another config in the same --out
     assert "holds a run with another config" in capsys.readouterr().err
+
+
+def test_the_example_sweep_uses_the_public_api_only():
+    import ast
+    from pathlib import Path
+
+    tree = ast.parse((Path(__file__).resolve().parents[1] / "examples" / "scaling_sweep.py").read_text())
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names]
+    names += [n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)]
+    modules = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    assert "train_run" in names and "observation_batch" in names
+    assert not [x for x in names + modules if any(part.startswith("_") and not part.startswith("__") for part in x.split("."))]
