@@ -24,7 +24,6 @@ import json
 import multiprocessing
 import os
 import platform
-import resource
 import sys
 import tempfile
 import time
@@ -37,6 +36,7 @@ def run_case(method: str, n: int, graph: str, obs: str, repeats: int) -> dict:
     """One case, in its own process: parameters, edges, training step, inference latency, peak RSS."""
     import torch
 
+    from sheafpolicy.evaluate.sweep import peak_rss_mb
     from sheafpolicy.graph import parse_graph
     from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
 
@@ -80,7 +80,7 @@ def run_case(method: str, n: int, graph: str, obs: str, repeats: int) -> dict:
     infer_s = best(lambda: policy.predict_action(infer_obs))
     return {"edges": len(edges), "parameters": sum(p.numel() for p in policy.parameters()),
             "train_step_ms": 1e3 * train_s, "infer_ms": 1e3 * infer_s,
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "peak_rss_mb": peak_rss_mb()}
 
 
 def _write(path: Path, payload: dict) -> None:

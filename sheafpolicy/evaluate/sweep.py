@@ -54,7 +54,7 @@ from sheafpolicy.policy.config import MAP_KINDS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint
 from sheafpolicy.train.config import load_config
 
-__all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "sweep"]
+__all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "peak_rss_mb", "sweep"]
 
 #: methods with no sheaf: the graph and the maps do not change them, so they get one cell per N
 SHEAFLESS_METHODS = ("cdp", "nddp")
@@ -88,11 +88,24 @@ def _run_dir(out: Path, cell: tuple[int, str, str, str], seed: int) -> Path:
     return (where if graph == "-" else where / f"{graph}_{maps}".replace(":", "")) / f"seed_{seed}"
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident set (MB): ``VmHWM`` of ``/proc/self/status``, its own address
+    space (``ru_maxrss`` also counts the parent's at the fork of a spawned process), else ``ru_maxrss``."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def measure_inference(run_dir: str, calls: int) -> dict[str, Any]:
     """Latency of ``calls`` batch-1 ``predict_action`` calls on the env's first observation (after two
     warm-up calls), the messages one call exchanges, and this process's peak memory."""
-    import resource
-
     import torch
 
     from sheafpolicy.evaluate.loading import load_run
@@ -123,7 +136,7 @@ def measure_inference(run_dir: str, calls: int) -> dict[str, Any]:
     if cfg.method == "latenttom_sl":
         policy.predict_action(batch, message_hook=count)
     env.close()
-    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak = torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_rss_mb()
     return {"calls": calls, "latency_p50_ms": 1e3 * float(np.percentile(times, 50)),
             "latency_p99_ms": 1e3 * float(np.percentile(times, 99)),
             "messages_per_step": len(sent) / cfg.n_action_steps, "bytes_per_step": sum(sent) / cfg.n_action_steps,
