@@ -1,7 +1,7 @@
 """Render the scenes' frames used in docs/tasks.md: the top camera and arm 0's wrist camera, part-way
 through an expert episode.
 
-    MUJOCO_GL=egl python examples/render_scenes.py [--out docs/images]
+    MUJOCO_GL=egl python examples/render_scenes.py [--out docs/images] [--only relay_n relay_n12]
 """
 
 import argparse
@@ -18,15 +18,20 @@ SCENES = [
     ("pour2", "pour2", {}, 0, 40, True),
     ("transport_n", "transport_n", {"n_arms": 4}, 0, 40, True),
     ("transport_n16", "transport_n", {"n_arms": 16}, 0, 40, False),
+    ("relay_n", "relay_n", {"n_arms": 4}, 0, 14, True),
+    ("relay_n12", "relay_n", {"n_arms": 12}, 0, 60, False),
 ]
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("docs/images"))
+    ap.add_argument("--only", nargs="+", choices=[s[0] for s in SCENES], help="render these frames only")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     for stem, task, options, seed, steps, wrist in SCENES:
+        if args.only and stem not in args.only:
+            continue
         env = make(task, **options)
         env.reset(seed=seed)
         expert = make_expert(env, seed)
