@@ -256,14 +256,22 @@ class RelayEnv(MultiArmEnv):
         return -self.pos_err
 
 
+def move_towards(env: RelayEnv, arm: int, target: np.ndarray, speed: float, grip: float) -> np.ndarray:
+    """Arm ``arm``'s action towards the tip position ``target`` (x, y) at ``speed`` (of ``MAX_STEP``),
+    with the gripper command ``grip``."""
+    step = (target[:2] - env.scene.tips()[arm][:2]) / env.MAX_STEP[:2]
+    return env.action_from_world(arm, step * min(1.0, speed / max(np.linalg.norm(step), 1e-9)), grip)
+
+
 class RelayExpert:
     """State feedback: every arm waits at its receiving point, the holder carries the box to the next
     overlap's hand-off point, the receiver closes its gripper when the box is there, the giver opens
-    its own one step later and backs off, then the receiver carries on.
+    its own once the receiver holds it and backs off, then the receiver carries on.
 
-    ``points`` (one draw per overlap, ``0`` west / ``1`` east) is shared by giver and receiver.
-    ``independent=True`` lets each arm draw its own points for both of its overlaps (the giver's and
-    the receiver's choices then agree only by chance: the miscoordination of independent sampling).
+    ``give[k]`` and ``receive[k]`` (``0`` west / ``1`` east) are where the giver and the receiver of
+    overlap ``k`` mean to hand off: one draw per overlap, shared by both. ``independent=True`` draws
+    them separately (the giver's and the receiver's choices then agree only by chance: the
+    miscoordination of independent sampling).
     """
 
     SPEED = 0.8  # of MAX_STEP
@@ -275,48 +283,39 @@ class RelayExpert:
     def reset(self, env: RelayEnv) -> None:
         n = env.n_arms
         shared = self.rng.integers(0, 2, n - 1)
-        # give[i]: where arm i hands the box on (overlap i); receive[i]: where it takes it (overlap i - 1)
         self.give = self.rng.integers(0, 2, n - 1) if self.independent else shared
         self.receive = self.rng.integers(0, 2, n - 1) if self.independent else shared
         self.speed = self.SPEED * self.rng.uniform(0.85, 1.15)
-        self.ready = np.zeros(n, int)  # control steps the hand-off condition has held (the giver waits one)
         self.done_giving = np.zeros(n, bool)
-
-    def _move(self, env: RelayEnv, arm: int, target: np.ndarray, grip: float) -> np.ndarray:
-        tip = env.scene.tips()[arm]
-        step = (target[:2] - tip[:2]) / env.MAX_STEP[:2]
-        limit = self.speed
-        return env.action_from_world(arm, step * min(1.0, limit / max(np.linalg.norm(step), 1e-9)), grip)
 
     def act(self, env: RelayEnv) -> dict[str, np.ndarray]:
         n, box = env.n_arms, env.box_pos()
         tips = env.scene.tips()
         actions = {}
+
+        def move(arm: int, target: np.ndarray, grip: float) -> np.ndarray:
+            return move_towards(env, arm, target, self.speed, grip)
+
         for i in range(n):
             if env.holding[i] and not self.done_giving[i]:
-                giver_near = i > 0 and env.holding[i - 1]
-                if giver_near:  # just received: hold still until the giver has let go
-                    actions[f"arm{i}"] = self._move(env, i, tips[i], 1.0)
-                    continue
-                if i == n - 1:  # the last arm carries to the goal
-                    actions[f"arm{i}"] = self._move(env, i, env.grip_point(i, env.goal[0]), 1.0)
-                    continue
-                x = env.handoff_points(i)[self.give[i]]
-                receiver_in_place = np.linalg.norm(tips[i + 1] - env.grip_point(i + 1, box[0])) <= CAPTURE * 0.7
-                at_point = abs(box[0] - x) <= 0.006
-                self.ready[i] = self.ready[i] + 1 if (at_point and receiver_in_place and env.holding[i + 1]) else 0
-                if self.ready[i] >= 1 and env.holding[i + 1]:
-                    self.done_giving[i] = True  # let go, then back off
-                    actions[f"arm{i}"] = self._move(env, i, tips[i], -1.0)
+                if i > 0 and env.holding[i - 1]:  # just received: hold still until the giver has let go
+                    actions[f"arm{i}"] = move(i, tips[i], 1.0)
+                elif i == n - 1:  # the last arm carries to the goal
+                    actions[f"arm{i}"] = move(i, env.grip_point(i, env.goal[0]), 1.0)
                 else:
-                    actions[f"arm{i}"] = self._move(env, i, env.grip_point(i, x), 1.0)
-                continue
-            if i > 0 and not self.done_giving[i] and not env.holding[i]:  # waiting to receive
+                    x = env.handoff_points(i)[self.give[i]]
+                    receiver_in_place = np.linalg.norm(tips[i + 1] - env.grip_point(i + 1, box[0])) <= CAPTURE * 0.7
+                    if abs(box[0] - x) <= 0.006 and receiver_in_place and env.holding[i + 1]:
+                        self.done_giving[i] = True  # the receiver holds it: let go, then back off
+                        actions[f"arm{i}"] = move(i, tips[i], -1.0)
+                    else:
+                        actions[f"arm{i}"] = move(i, env.grip_point(i, x), 1.0)
+            elif i > 0 and not self.done_giving[i] and not env.holding[i]:  # waiting to receive
                 x = env.handoff_points(i - 1)[self.receive[i - 1]]
                 box_here = abs(box[0] - x) <= 0.006 and env.holding[i - 1]
-                actions[f"arm{i}"] = self._move(env, i, env.grip_point(i, x), 1.0 if box_here else -1.0)
-                continue
-            actions[f"arm{i}"] = self._move(env, i, env.rest_point(i, tips[i][0]), -1.0)  # done: stay clear
+                actions[f"arm{i}"] = move(i, env.grip_point(i, x), 1.0 if box_here else -1.0)
+            else:
+                actions[f"arm{i}"] = move(i, env.rest_point(i, tips[i][0]), -1.0)  # done: stay clear
         return actions
 
 
@@ -324,15 +323,11 @@ class OneArmCarrier:
     """The best a single arm can do: arm 0 (which starts holding the box) carries it towards the goal
     alone, the others stay back with their grippers open. Its span ends at the first overlap."""
 
+    SPEED = RelayExpert.SPEED
+
     def reset(self, env: RelayEnv) -> None:
         pass
 
     def act(self, env: RelayEnv) -> dict[str, np.ndarray]:
-        tips = env.scene.tips()
-        actions = {}
-        for i in range(env.n_arms):
-            target = env.grip_point(0, env.goal[0]) if i == 0 else env.rest_point(i)
-            step = (target[:2] - tips[i][:2]) / env.MAX_STEP[:2]
-            actions[f"arm{i}"] = env.action_from_world(i, step * min(1.0, 0.8 / max(np.linalg.norm(step), 1e-9)),
-                                                       1.0 if i == 0 else -1.0)
-        return actions
+        return {f"arm{i}": move_towards(env, i, env.grip_point(0, env.goal[0]) if i == 0 else env.rest_point(i),
+                                        self.SPEED, 1.0 if i == 0 else -1.0) for i in range(env.n_arms)}
