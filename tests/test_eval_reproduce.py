@@ -56,16 +56,16 @@ def test_reproduce_extends_a_partial_dataset_and_refuses_a_larger_one(tmp_path):
 
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.data.collect import collect
-    from sheafpolicy.evaluate.reproduce import _prepare_dataset
+    from sheafpolicy.evaluate.reproduce import prepare_dataset
 
     data = tmp_path / "dataset.zarr"
     collect("pusht2", 2, data, options={"obs_mode": "state"}, progress=False)
     args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state", task_option=[])
-    _prepare_dataset(args, data)
+    prepare_dataset(args, data)
     buf = ReplayBuffer.open(data)
     assert buf.n_episodes == 3 and buf.attrs["episode_seeds"][:2] == [0, 1]
     with pytest.raises(ValueError, match="holds 3 demonstrations, more than --collect-episodes 2"):
-        _prepare_dataset(Namespace(**{**vars(args), "collect_episodes": 2}), data)
+        prepare_dataset(Namespace(**{**vars(args), "collect_episodes": 2}), data)
 
 
 def test_reproduce_rejects_bad_budgets(capsys):

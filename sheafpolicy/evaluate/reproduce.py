@@ -53,7 +53,8 @@ from sheafpolicy.policy.config import METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
 from sheafpolicy.train.config import TrainConfig, load_config, parse_overrides, read_config_file
 
-__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
+__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "evaluate_cached", "main", "prepare_dataset", "reproduce",
+           "train_cached"]
 
 ALL_METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
 ROBUSTNESS_METHODS = ("cdp", "nddp", "latenttom", "latenttom_sl")
@@ -68,8 +69,9 @@ SWEEPS = {
 CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
 
 
-def _train(run_dir: Path, config: TrainConfig) -> float:
-    """Train (or resume, or skip) one run; returns the seconds spent now.
+def train_cached(run_dir: Path, config: TrainConfig) -> float | None:
+    """Train (or resume, or skip) one run; returns the seconds its training took (kept in
+    ``train_seconds.json``; ``None`` for a finished run that has none).
 
     A run directory trained with another config (anything but the resumable keys) is refused.
     """
@@ -88,13 +90,16 @@ def _train(run_dir: Path, config: TrainConfig) -> float:
         if changes:
             raise ValueError(f"{run_dir} holds a run with another config ({'; '.join(changes)}): "
                              "remove it or use another --out")
+    timing = run_dir / "train_seconds.json"
     done = [s for s, _ in list_checkpoints(run_dir)]
     if done and done[-1] >= config.steps:
-        return 0.0
-    return train_run(config, run_dir, resume=saved.is_file())["seconds"]
+        return json.loads(timing.read_text())["seconds"] if timing.is_file() else None
+    seconds = train_run(config, run_dir, resume=saved.is_file())["seconds"]
+    atomic_write_text(timing, json.dumps({"seconds": seconds}) + "\n")
+    return seconds
 
 
-def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
+def evaluate_cached(run_dir: Path, name: str, episodes: int, workers: int, faults: str | None = None,
               env_overrides: dict | None = None) -> dict[str, Any]:
     """Evaluate the run's newest checkpoint (or return the cached summary made with the same settings)."""
     out = run_dir / "eval" / name
@@ -117,7 +122,7 @@ def _evaluate(run_dir: Path, name: str, episodes: int, workers: int, faults: str
     return summary
 
 
-def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
+def prepare_dataset(args: argparse.Namespace, data: Path) -> None:
     """Collect ``--collect-episodes`` demonstrations into ``data``, extending a store that holds fewer."""
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.data.collect import collect
@@ -191,7 +196,7 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "dataset.zarr"
-    _prepare_dataset(args, data)
+    prepare_dataset(args, data)
     env_options = parse_env_options(args.env_option)
     conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
     results: dict[str, dict[int, dict[str, Any]]] = {}
@@ -201,19 +206,15 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
             overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
             config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
             print(f"== {method} seed {seed}: train ({config.steps} steps) -> {run_dir}")
-            seconds = _train(run_dir, config)
-            timing_file = run_dir / "train_seconds.json"
-            if seconds:
-                atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
-            entry = {"train_seconds": json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None, "eval": {}}
+            entry = {"train_seconds": train_cached(run_dir, config), "eval": {}}
             for name, env_overrides in conditions.items():
                 print(f"   evaluate {name}: {args.episodes} episodes")
-                entry["eval"][name] = _evaluate(run_dir, name, args.episodes, args.workers, env_overrides=env_overrides)
+                entry["eval"][name] = evaluate_cached(run_dir, name, args.episodes, args.workers, env_overrides=env_overrides)
             if args.robustness and method in ROBUSTNESS_METHODS:
                 for sweep, (_, points) in SWEEPS.items():
                     for severity, spec in points:
                         print(f"   evaluate {sweep} {severity}: {spec} ({args.robustness_episodes} episodes)")
-                        entry["eval"][f"{sweep}_{severity}"] = _evaluate(
+                        entry["eval"][f"{sweep}_{severity}"] = evaluate_cached(
                             run_dir, f"{sweep}_{severity}", args.robustness_episodes, args.workers, faults=spec,
                             env_overrides=env_options
                         )

@@ -48,7 +48,7 @@ from sheafpolicy.envs.properties import wilson_interval
 from sheafpolicy.evaluate.evaluator import EVAL_SEED
 from sheafpolicy.evaluate.plots import save_figure
 from sheafpolicy.evaluate.report import format_table
-from sheafpolicy.evaluate.reproduce import _evaluate, _prepare_dataset, _train
+from sheafpolicy.evaluate.reproduce import evaluate_cached, prepare_dataset, train_cached
 from sheafpolicy.graph import GRAPH_NAMES
 from sheafpolicy.policy.config import MAP_KINDS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint
@@ -158,12 +158,11 @@ def _measured(run_dir: Path, calls: int) -> dict[str, Any]:
     return result
 
 
-def _training(run_dir: Path) -> dict[str, float | None]:
+def _samples_per_s(run_dir: Path) -> float | None:
+    """The mean training throughput logged in the run's ``metrics.csv``."""
     with open(run_dir / "metrics.csv", newline="") as f:
         rates = [float(r["samples_per_s"]) for r in csv.DictReader(f) if r.get("samples_per_s")]
-    timing = run_dir / "train_seconds.json"
-    return {"samples_per_s": float(np.mean(rates)) if rates else None,
-            "train_seconds": json.loads(timing.read_text())["seconds"] if timing.is_file() else None}
+    return float(np.mean(rates)) if rates else None
 
 
 def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
@@ -191,7 +190,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
     for n in args.n_arms:
         data = out / "data" / f"n{n}.zarr"
         data.parent.mkdir(parents=True, exist_ok=True)
-        _prepare_dataset(argparse.Namespace(**{**vars(args), "task_option": [*args.task_option, f"n_arms={n}"]}), data)
+        prepare_dataset(argparse.Namespace(**{**vars(args), "task_option": [*args.task_option, f"n_arms={n}"]}), data)
         for cell in (c for c in args.cells if c[0] == n):
             _, method, graph, maps = cell
             per_seed = []
@@ -202,12 +201,11 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                     overrides += [f"graph={graph}", f"policy.restriction_maps={maps}"]
                 config = load_config(args.config, overrides, base={"task": args.task, "method": method, "data": str(data)})
                 print(f"== N={n} {method} {graph} {maps} seed {seed}: train ({config.steps} steps) -> {run_dir}")
-                seconds = _train(run_dir, config)
-                if seconds:
-                    atomic_write_text(run_dir / "train_seconds.json", json.dumps({"seconds": seconds}) + "\n")
-                summary = _evaluate(run_dir, "nominal", args.episodes, args.workers)
+                seconds = train_cached(run_dir, config)
+                summary = evaluate_cached(run_dir, "nominal", args.episodes, args.workers)
                 per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],
-                                 **_training(run_dir), **_measured(run_dir, args.latency_calls)})
+                                 "samples_per_s": _samples_per_s(run_dir), "train_seconds": seconds,
+                                 **_measured(run_dir, args.latency_calls)})
             rows.append(_cell_row(cell, per_seed))
             _write_results(out, args, rows)  # after every cell: an interrupted sweep keeps what finished
     _write_figures(out, args, rows)
