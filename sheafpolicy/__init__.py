@@ -7,7 +7,7 @@ stays fast and needs none of the optional extras.
 
 from importlib import import_module
 
-from sheafpolicy.graph import AgentGraph
+from sheafpolicy.graph import GRAPH_NAMES, AgentGraph, parse_graph
 from sheafpolicy.sheaf import CellularSheaf, SheafLearner
 
 __version__ = "0.1.0"
@@ -21,6 +21,7 @@ _LAZY = {
     "PolicyConfig": "sheafpolicy.policy.config",
     "METHODS": "sheafpolicy.policy.config",
     "LatentToMPolicy": "sheafpolicy.policy.policy",
+    "observation_batch": "sheafpolicy.policy.observations",
     "AgentPolicy": "sheafpolicy.policy.agent",
     "make": "sheafpolicy.envs",
     "make_expert": "sheafpolicy.envs",
@@ -43,6 +44,7 @@ _LAZY = {
     "CheckpointError": "sheafpolicy.train",
     "TrainingInterrupted": "sheafpolicy.train",
     "resolve_device": "sheafpolicy.train.device",
+    "train_run": "sheafpolicy.train",
     "evaluate_checkpoint": "sheafpolicy.evaluate",
     "evaluate_policy": "sheafpolicy.evaluate",
     "parse_faults": "sheafpolicy.evaluate",
@@ -54,7 +56,7 @@ _LAZY = {
     "run_deployment": "sheafpolicy.deploy.deployment",
 }
 
-__all__ = ["AgentGraph", "CellularSheaf", "SheafLearner", *_LAZY]
+__all__ = ["AgentGraph", "GRAPH_NAMES", "parse_graph", "CellularSheaf", "SheafLearner", *_LAZY]
 
 
 def __getattr__(name: str):

@@ -60,21 +60,23 @@ def test_reproduce_extends_a_partial_dataset_and_refuses_a_larger_one(tmp_path):
 
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.data.collect import collect
-    from sheafpolicy.evaluate.reproduce import _prepare_dataset
+    from sheafpolicy.evaluate.reproduce import prepare_dataset
 
     data = tmp_path / "dataset.zarr"
     collect("pusht2", 2, data, options={"obs_mode": "state"}, progress=False)
     args = Namespace(task="pusht2", collect_episodes=3, workers=1, obs_mode="state", recipe="mlp_h16", task_option=[])
-    _prepare_dataset(args, data)
+    prepare_dataset(args, data)
     buf = ReplayBuffer.open(data)
     assert buf.n_episodes == 3 and buf.attrs["episode_seeds"][:2] == [0, 1]
     with pytest.raises(ValueError, match="holds 3 demonstrations, more than --collect-episodes 2"):
-        _prepare_dataset(Namespace(**{**vars(args), "collect_episodes": 2}), data)
+        prepare_dataset(Namespace(**{**vars(args), "collect_episodes": 2}), data)
     # a complete store collected with other task options is refused, not reused under the new ones
     with pytest.raises(ValueError, match=r"collected with other task options \(stored, given\): \{'action_mode': \('delta', 'absolute'\)\}"):
-        _prepare_dataset(Namespace(**{**vars(args), "recipe": "mlp_h16_abs"}), data)
+        prepare_dataset(Namespace(**{**vars(args), "recipe": "mlp_h16_abs"}), data)
     with pytest.raises(ValueError, match="--task-option 'n_arms' is not of the form KEY=VALUE"):
-        _prepare_dataset(Namespace(**{**vars(args), "task_option": ["n_arms"]}), data)
+        prepare_dataset(Namespace(**{**vars(args), "task_option": ["n_arms"]}), data)
+    with pytest.raises(ValueError, match=r"--task-option obs_mode=...: use --obs-mode"):
+        prepare_dataset(Namespace(**{**vars(args), "task_option": ["obs_mode=rgb"]}), data)
 
 
 def test_message_drop_is_swept_only_for_methods_that_exchange_messages():

@@ -191,12 +191,12 @@ class PushT2Env(MultiArmEnv):
         pos, yaw = self.t_pose()
         tips = self.scene.tips()
         if self.object_view == "world":
-            t_fields = [Field("point2", pos), Field("yaw", yaw)]
+            t_fields = [Field("point2", pos, "T"), Field("yaw", yaw, "T")]
         else:
             error = wrap_angle(yaw - self.yaw0)
-            t_fields = [Field("vector2", self.goal - pos), Field("scalar", np.array([np.cos(error), np.sin(error)]))]
+            t_fields = [Field("vector2", self.goal - pos, "T"), Field("scalar", np.array([np.cos(error), np.sin(error)]), "T")]
         return [*t_fields, Field("point2", self.goal), Field("yaw", self.yaw0),
-                *(Field("point2", tips[i, :2]) for i in range(self.n_arms))]
+                *(Field("point2", tips[i, :2], f"arm{i}") for i in range(self.n_arms))]
 
     # -- metrics ----------------------------------------------------------------------------
     def update_metrics(self) -> None:

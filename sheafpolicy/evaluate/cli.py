@@ -27,6 +27,7 @@ from typing import Any
 from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, LOCKSTEP, evaluate_checkpoint
 from sheafpolicy.evaluate.faults import inactive_faults, parse_faults
+from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, load_state
 from sheafpolicy.train.config import load_yaml
@@ -56,6 +57,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="also plot the agents' consensus embeddings over episode 0 (PCA, before/after SL)")
     parser.add_argument("--env-option", action="append", default=[], metavar="KEY=VALUE",
                         help="override an env option of the dataset, e.g. friction=asymmetric or max_steps=60")
+    parser.add_argument("--graph", default=None,
+                        help="the scene's agent graph (whose tips a con_view=partial arm sees): complete, ring, chain, "
+                             "star, grid:RxC or an edge list; the policy keeps the graph it trained on "
+                             "(the same as --env-option graph=...)")
     return parser
 
 
@@ -135,7 +140,8 @@ def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path
 
 def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str, Any]:
     """What the evaluation is made of, checked before any episode: the faults against the agents and
-    the episode length (a fault that cannot act is a warning), the checkpoint and its weights."""
+    the episode length (a fault that cannot act is a warning), the env options (by making the env),
+    the checkpoint and its weights."""
     from sheafpolicy.train.build import missing_ema
 
     checkpoint = latest_checkpoint(args.ckpt)
@@ -144,6 +150,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
         raise missing_ema(checkpoint, state)
     agents = state.get("policy_config", {}).get("agents", [])
     plan = parse_faults(args.faults, agents)
+    if env_options and "dataset_meta" in state:  # a bad option (a graph over other arms, ...) fails before any episode
+        make_env_for(state["dataset_meta"], **env_options).close()
     max_steps = {**state.get("dataset_meta", {}).get("options", {}), **env_options}.get("max_steps")
     if isinstance(max_steps, int):
         for problem in inactive_faults(plan, max_steps):
@@ -154,6 +162,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
+    if args.graph is not None:
+        args.env_option.append(f"graph={args.graph}")
     try:
         if args.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {args.episodes}")

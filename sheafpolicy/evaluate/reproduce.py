@@ -9,7 +9,9 @@ options of the dataset's task (``n_arms=4``, ``con_view=local``), which evaluati
 friction (trained on nominal data, as in the paper). ``--robustness`` adds fault sweeps
 (freeze length, observation delay, message drop, consensus noise) for CDP, NDDP, LatentToM and
 LatentToM+SL; message drop only for the methods that exchange messages at inference
-(:data:`~sheafpolicy.policy.config.MESSAGE_METHODS`). Layout of ``--out``::
+(:data:`~sheafpolicy.policy.config.MESSAGE_METHODS`). The runs train on the dataset's graph unless
+the override ``graph=...`` (``complete | ring | chain | star | grid:RxC`` or an edge list) names
+another over the same arms, which each run's ``config.json`` records. Layout of ``--out``::
 
     dataset.zarr                     the expert data (collected once)
     <method>/seed_<k>/               a run directory (train CLI layout)
@@ -66,7 +68,7 @@ from sheafpolicy.train.config import load_config, parse_overrides, read_config_f
 from sheafpolicy.train.device import check_device_name, resolve_device
 from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, get_recipe
 
-__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "reproduce"]
+__all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "prepare_dataset", "reproduce", "sweeps_for"]
 
 ALL_METHODS = ("cdp", "nddp", "ncddp", "latenttom", "latenttom_sl")
 ROBUSTNESS_METHODS = ("cdp", "nddp", "latenttom", "latenttom_sl")
@@ -108,7 +110,7 @@ def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env
     return jobs
 
 
-def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
+def prepare_dataset(args: argparse.Namespace, data: Path) -> None:
     """Collect ``--collect-episodes`` demonstrations into ``data``, extending a store that holds fewer."""
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.data.collect import collect
@@ -132,9 +134,12 @@ def _prepare_dataset(args: argparse.Namespace, data: Path) -> None:
 
 
 def _task_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The dataset's task options: the recipe's, then ``--obs-mode`` and ``--task-option``."""
-    return {**get_recipe(args.recipe).env, "obs_mode": args.obs_mode,
-            **parse_env_options(args.task_option, flag="--task-option")}
+    """The dataset's task options: the recipe's, then ``--obs-mode`` and every ``--task-option``
+    (``n_arms=4``, ``graph=chain``, ``con_view=partial``: ``sheafpolicy collect``'s task options)."""
+    options = parse_env_options(args.task_option, flag="--task-option")
+    if "obs_mode" in options:
+        raise ValueError("--task-option obs_mode=...: use --obs-mode")
+    return {**get_recipe(args.recipe).env, "obs_mode": args.obs_mode, **options}
 
 
 def _refuse_fixed_keys(args: argparse.Namespace) -> None:
@@ -195,7 +200,7 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "dataset.zarr"
-    _prepare_dataset(args, data)
+    prepare_dataset(args, data)
     env_options = parse_env_options(args.env_option)
     conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
     jobs = _plan(args, out, data, conditions, env_options)
@@ -241,9 +246,10 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
 
 def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict, figures: list[Path]) -> None:
     command = "sheafpolicy reproduce " + " ".join(args.argv)
+    scene = ", ".join(f"{k}={v}" for k, v in _task_options(args).items() if k != "obs_mode")
     lines = [f"# {args.task}: {args.seeds} seeds x {args.episodes} episodes, {args.steps} training steps, "
-             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations, recipe {args.recipe}, "
-             f"task options {_task_options(args)})", "", f"    {command}", ""]
+             f"{args.collect_episodes} demonstrations ({args.obs_mode} observations, recipe {args.recipe}"
+             f"{', ' + scene if scene else ''})", "", f"    {command}", ""]
     for name in conditions:
         lines += [f"## {name}", "", "```", _table(results, name), "```", ""]
     lines += ["figures: " + ", ".join(str(f.relative_to(out)) for f in figures), ""]
@@ -275,7 +281,7 @@ def _write_results(out: Path, args: argparse.Namespace, results: dict, condition
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(prog="sheafpolicy reproduce", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--task", required=True, help="pusht2 or pour2")
+    parser.add_argument("--task", required=True, help="a registered task: pusht2, pour2, transport_n, relay_n")
     parser.add_argument("--out", default=None, help="output directory (default runs/reproduce_<task>)")
     parser.add_argument("--methods", nargs="+", default=list(ALL_METHODS), choices=METHODS,
                         help=f"default: {' '.join(ALL_METHODS)} (the paper's five); also ncddp_proj, the authors' NCDDP")
