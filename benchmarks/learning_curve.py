@@ -1,16 +1,17 @@
 """Success against training steps, per task, method and recipe: which recipe learns, and where each
 method's curve flattens. Writes ``benchmarks/results/learning_curve.json`` (a list of records
-``{"task", "variant", "method", "recipe", "step", "success", "episodes", "ci95", "train_cpu_s"}``)
+``{"task", "variant", "method", "recipe", "n_action_steps", "step", "success", "episodes", "ci95", "train_cpu_s"}``)
 after every evaluation, and ``docs/images/learning_curve_<task>.png``.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
-        --recipes mlp_h16 [--episodes 50] [--points 4] [--root runs/learning_curve]
+        --recipes mlp_h16 [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve]
 
 Recipes are ``benchmarks/recipes.yaml`` entries: ``demos`` (expert episodes, collection seeds
 0..), ``env`` (task options, e.g. ``action_mode``), ``steps`` and ``train`` (TrainConfig overrides,
 ``policy`` included). Each (task, variant, method, recipe) is one training with a checkpoint at
 every ``steps / points``; each checkpoint is evaluated on ``--episodes`` unseen starts (seeds
-555000..). Everything is resumable: the datasets, the runs (their checkpoints) and the records.
+555000..), executing ``--n-action-steps`` actions per plan (default: the recipe's; training does
+not depend on it, so one training serves every value). Everything is resumable: the datasets, the runs (their checkpoints) and the records.
 Training runs on one torch thread, so ``train_cpu_s`` is the CPU time of one core.
 """
 
@@ -108,6 +109,7 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=4, help="checkpoints per run (at k / points of the steps)")
     ap.add_argument("--root", type=Path, default=ROOT / "runs" / "learning_curve")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--n-action-steps", type=int, default=None, help="actions executed per plan (default: the recipe's)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -130,17 +132,20 @@ def main() -> None:
             for variant in args.variants or VARIANTS[args.task]:
                 overrides = VARIANTS[args.task][variant][1]
                 for step, ckpt in list_checkpoints(run):
-                    key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name, step=step)
+                    executed = args.n_action_steps or recipe.train["policy"]["n_action_steps"]
+                    key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name,
+                               n_action_steps=executed, step=step)
                     if any(all(r.get(k) == v for k, v in key.items()) and r["episodes"] == args.episodes
                            for r in load_records()):
                         continue
                     rows = evaluate_checkpoint(ckpt, args.episodes, workers=args.workers, progress=False,
-                                               env_overrides=overrides, seed=EVAL_SEED)
+                                               env_overrides=overrides, seed=EVAL_SEED, n_action_steps=executed)
                     wins = sum(bool(r["success"]) for r in rows)
                     add_record({**key, "success": wins / len(rows), "episodes": len(rows),
                                 "ci95": list(wilson_interval(wins, len(rows))),
                                 "train_cpu_s": cpu * step / recipe["steps"]})
-                    print(f"{args.task}/{variant} {method} {recipe_name} step {step}: {wins}/{len(rows)}", flush=True)
+                    print(f"{args.task}/{variant} {method} {recipe_name} act {executed} step {step}: {wins}/{len(rows)}",
+                          flush=True)
     plot(load_records(), args.task)
 
 
@@ -157,11 +162,13 @@ def plot(records: list[dict], task: str) -> None:
         return
     fig, axes = plt.subplots(1, len(variants), figsize=(5.5 * len(variants), 4), squeeze=False)
     for ax, variant in zip(axes[0], variants):
-        for method, recipe in sorted({(r["method"], r["recipe"]) for r in mine if r["variant"] == variant}):
+        lines = sorted({(r["method"], r["recipe"], r["n_action_steps"]) for r in mine if r["variant"] == variant})
+        for method, recipe, executed in lines:
             pts = sorted((r["step"], r["success"], *r["ci95"]) for r in mine
-                         if (r["variant"], r["method"], r["recipe"]) == (variant, method, recipe))
+                         if (r["variant"], r["method"], r["recipe"], r["n_action_steps"])
+                         == (variant, method, recipe, executed))
             steps, rate, lo, hi = zip(*pts)
-            line, = ax.plot(steps, rate, marker="o", label=f"{method} / {recipe}")
+            line, = ax.plot(steps, rate, marker="o", label=f"{method} / {recipe} / act {executed}")
             ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
         ax.set(title=f"{task} ({variant})", xlabel="training steps", ylabel="success", ylim=(0, 1))
         ax.grid(alpha=0.3)

@@ -280,6 +280,35 @@ def test_each_setting_gets_its_own_folder_and_summary(toy_run, capsys):
     assert (toy_run / "eval" / "nominal_1ep_step_00000003" / "summary.json").is_file()
 
 
+def test_n_action_steps_replans_more_often_without_retraining(toy_run, capsys, monkeypatch):
+    import json
+
+    from sheafpolicy.evaluate import evaluator
+    from sheafpolicy.train.checkpoint import latest_checkpoint, load_state
+
+    calls = []
+    monkeypatch.setattr(evaluator, "_POLICIES", {})  # load afresh, through the counting loader
+    original = evaluator.load_policy
+
+    def counting(*args, **kwargs):
+        policy, state = original(*args, **kwargs)
+        predict = policy.predict_action
+        policy.predict_action = lambda *a, **k: calls.append(policy.cfg.n_action_steps) or predict(*a, **k)
+        return policy, state
+
+    monkeypatch.setattr(evaluator, "load_policy", counting)
+    trained = json.loads((toy_run / "config.json").read_text())["policy"]
+    assert _eval("--ckpt", str(toy_run), "--n-action-steps", "1", "--lockstep", "1") == 0
+    summary = json.loads((toy_run / "eval" / "nominal_1ep_act1" / "summary.json").read_text())
+    assert summary["n_action_steps"] == 1 and summary["steps_mean"] == 10
+    assert calls == [1] * 10 and trained["n_action_steps"] > 1  # one plan per control step, the run unchanged
+    assert json.loads((toy_run / "config.json").read_text())["policy"] == trained
+    stored = load_state(latest_checkpoint(toy_run))["policy_config"]  # every field, defaults included
+    room = stored["horizon"] - stored["n_obs_steps"] + 1
+    assert _eval("--ckpt", str(toy_run), "--n-action-steps", str(room + 1)) == 2
+    assert f"--n-action-steps must be in [1, {room}]" in capsys.readouterr().err
+
+
 def test_out_is_checked_before_any_episode(toy_run, tmp_path, capsys, monkeypatch):
     import sheafpolicy.evaluate.cli as eval_cli
 

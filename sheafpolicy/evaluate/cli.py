@@ -5,8 +5,8 @@
 Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summary.json`` and,
 with ``--video``, MP4s to ``RUN_DIR/eval/<settings>/`` (or ``--out``), and prints a summary
 table. The folder name holds every setting that changes the numbers: the faults (or
-``nominal``), the env options, the episode count, a non-default ``--seed`` and ``--no-ema``
-(e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_no-ema``; a ``--ckpt`` naming one
+``nominal``), the env options, the episode count, a non-default ``--seed``, ``--n-action-steps``
+and ``--no-ema`` (e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_act2_no-ema``; a ``--ckpt`` naming one
 checkpoint directory adds its name, e.g. ``nominal_20ep_step_00000500``); ``summary.json`` records them
 with the checkpoint and the weights (``ema`` or ``raw``) it evaluated. ``--out`` is checked
 before any episode runs: a file, an unwritable path or a folder holding an evaluation made with
@@ -50,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
                              f"per-episode results (DDIM, low-dim, no message drops); 1 = one at a time (default {LOCKSTEP})")
     parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/eval/<faults>)")
     parser.add_argument("--no-ema", action="store_true", help="use the raw weights instead of the EMA")
+    parser.add_argument("--n-action-steps", type=int, default=None,
+                        help="actions executed per plan (default: the run's policy.n_action_steps; training does "
+                             "not depend on it, so re-planning more often needs no retraining)")
     parser.add_argument("--device", default="auto",
                         help="where the policy runs: auto (CUDA when present, else CPU), cpu, cuda, cuda:K or mps; "
                              "the simulator runs on the CPU")
@@ -105,6 +108,8 @@ def default_output(args: argparse.Namespace) -> Path:
     parts = [args.faults or "nominal", *args.env_option, f"{args.episodes}ep"]
     if args.seed != EVAL_SEED:
         parts.append(f"seed{args.seed}")
+    if args.n_action_steps is not None:
+        parts.append(f"act{args.n_action_steps}")
     if args.no_ema:
         parts.append("no-ema")
     if (ckpt / "manifest.json").is_file():
@@ -148,8 +153,14 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
     state = load_state(checkpoint)
     if not args.no_ema and not (checkpoint / "ema.safetensors").is_file():
         raise missing_ema(checkpoint, state)
-    agents = state.get("policy_config", {}).get("agents", [])
+    policy_config = state.get("policy_config", {})
+    agents = policy_config.get("agents", [])
     plan = parse_faults(args.faults, agents)
+    if args.n_action_steps is not None and "horizon" in policy_config:
+        horizon, n_obs = policy_config["horizon"], policy_config.get("n_obs_steps", 1)
+        if not 1 <= args.n_action_steps <= horizon - n_obs + 1:
+            raise ValueError(f"--n-action-steps must be in [1, {horizon - n_obs + 1}] (horizon {horizon} - n_obs_steps "
+                             f"{n_obs} + 1), got {args.n_action_steps}")
     if env_options and "dataset_meta" in state:  # a bad option (a graph over other arms, ...) fails before any episode
         make_env_for(state["dataset_meta"], **env_options).close()
     max_steps = {**state.get("dataset_meta", {}).get("options", {}), **env_options}.get("max_steps")
@@ -157,7 +168,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
         for problem in inactive_faults(plan, max_steps):
             warnings.warn(f"--faults: {problem}, so it never takes effect", stacklevel=2)
     return {"faults": args.faults or "none", "env_options": env_options, "episodes": args.episodes, "seed": args.seed,
-            "weights": "raw" if args.no_ema else "ema", **checkpoint_identity(checkpoint)}
+            "weights": "raw" if args.no_ema else "ema", **checkpoint_identity(checkpoint),
+            **({} if args.n_action_steps is None else {"n_action_steps": args.n_action_steps})}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = evaluate_checkpoint(
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
-            env_overrides=env_options, lockstep=args.lockstep, device=args.device,
+            env_overrides=env_options, lockstep=args.lockstep, device=args.device, n_action_steps=args.n_action_steps,
         )
         summary = summarize(rows)
         write_csv(rows, out / "episodes.csv")

@@ -100,6 +100,9 @@ class EvalJob:
     env_overrides: tuple[tuple[str, Any], ...] = ()  # sorted (option, value) pairs
     lockstep: int = LOCKSTEP  # episodes run together where exact; 1 = one at a time
     device: str = "auto"  # where the policy runs (auto: CUDA when present); the simulator stays on the CPU
+    #: actions executed per plan (None: the run's ``policy.n_action_steps``); training never uses it,
+    #: so any value with ``n_obs_steps - 1 + n_action_steps <= horizon`` fits a trained run
+    n_action_steps: int | None = None
 
     @classmethod
     def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
@@ -112,7 +115,7 @@ class EvalJob:
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process, loaded on first use: (checkpoint, use_ema, device) -> (policy, dataset meta), and
+#: per process, loaded on first use: (checkpoint, use_ema, device, n_action_steps) -> (policy, dataset meta), and
 #: (task and options, env_overrides) -> envs, shared by the checkpoints of one task.
 _POLICIES: dict[tuple, tuple[Any, dict]] = {}
 _ENVS: dict[tuple, list[Any]] = {}
@@ -120,9 +123,11 @@ _ENVS: dict[tuple, list[Any]] = {}
 
 def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
     """The job's policy and at least ``n_envs`` envs of its task (made on demand, kept)."""
-    key = (job.checkpoint, job.use_ema, job.device)
+    key = (job.checkpoint, job.use_ema, job.device, job.n_action_steps)
     if key not in _POLICIES:
         policy, state = load_policy(job.checkpoint, use_ema=job.use_ema, device=job.device)
+        if job.n_action_steps is not None:
+            policy.cfg = dataclasses.replace(policy.cfg, n_action_steps=job.n_action_steps)
         _POLICIES[key] = (policy.eval(), state["dataset_meta"])
     policy, meta = _POLICIES[key]
     envs = _ENVS.setdefault((json.dumps([meta["task"], meta.get("options", {})], sort_keys=True), job.env_overrides), [])

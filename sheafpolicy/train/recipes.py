@@ -37,15 +37,18 @@ RECIPES: dict[str, Recipe] = {
     # the same with absolute actions (commanded positions) instead of displacements
     "mlp_h16_abs": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)},
                           env={"action_mode": "absolute"}),
-    # twice the demonstrations and three times the steps: mlp_h16_abs had not flattened at 8000
-    "mlp_h16_abs_long": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500, "policy": dict(_MLP_H16)},
+    # twice the demonstrations and three times the steps (mlp_h16_abs had not flattened at 8000),
+    # re-planning every 2 control steps (training does not depend on it; CDP 56% -> 76% at 24000 steps)
+    "mlp_h16_abs_long": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500,
+                                            "policy": {**_MLP_H16, "n_action_steps": 2}},
                                env={"action_mode": "absolute"}),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)},
                                env={"action_mode": "absolute", "object_view": "goal"}),
     # the demo's: mlp_h16_abs on a budget that fits make demo (< 10 minutes on 2 cores)
-    "mlp_h16_abs_demo": Recipe(300, 4000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)},
+    "mlp_h16_abs_demo": Recipe(300, 4000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
+                                            "policy": {**_MLP_H16, "n_action_steps": 2}},
                                env={"action_mode": "absolute"}),
 }
 PROTOCOL_RECIPE = "mlp_h16_abs_long"
