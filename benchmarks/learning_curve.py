@@ -6,9 +6,8 @@ after every evaluation, and ``docs/images/learning_curve_<task>.png``.
     MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
         --recipes mlp_h16 [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve]
 
-Recipes are ``benchmarks/recipes.yaml`` entries: ``demos`` (expert episodes, collection seeds
-0..), ``env`` (task options, e.g. ``action_mode``), ``steps`` and ``train`` (TrainConfig overrides,
-``policy`` included). Each (task, variant, method, recipe) is one training with a checkpoint at
+Recipes are :data:`sheafpolicy.train.recipes.RECIPES` (demonstrations, task options, steps and
+TrainConfig overrides). Each (task, variant, method, recipe) is one training with a checkpoint at
 every ``steps / points``; each checkpoint is evaluated on ``--episodes`` unseen starts (seeds
 555000..), executing ``--n-action-steps`` actions per plan (default: the recipe's; training does
 not depend on it, so one training serves every value). Everything is resumable: the datasets, the runs (their checkpoints) and the records.
@@ -26,7 +25,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "learning_curve.json"
-RECIPES = ROOT / "benchmarks" / "recipes.yaml"
 EVAL_SEED = 555000
 #: evaluation conditions per task variant: name -> (dataset options, evaluation env overrides)
 VARIANTS = {
@@ -75,16 +73,16 @@ def _episodes(path: Path) -> int:
     return ReplayBuffer.open(path).n_episodes
 
 
-def train(root: Path, task: str, method: str, recipe_name: str, recipe: dict, data: Path, points: int) -> tuple[Path, float]:
+def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Path, points: int) -> tuple[Path, float]:
     """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory and CPU seconds."""
     from sheafpolicy.train.cli import train_run
     from sheafpolicy.train.checkpoint import list_checkpoints
     from sheafpolicy.train.config import load_config
 
-    steps = int(recipe["steps"])
+    steps = recipe.steps
     run = root / "runs" / task / recipe_name / method
     every = steps // points
-    overrides = dict(recipe.get("train", {}))
+    overrides = dict(recipe.train)
     config = load_config(None, [], base=dict(task=task, method=method, data=str(data), steps=steps, seed=0,
                                               checkpoint_every=every, keep_checkpoints=points + 1, progress=True,
                                               **overrides))
@@ -117,16 +115,16 @@ def main() -> None:
     from sheafpolicy.envs.properties import wilson_interval
     from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
     from sheafpolicy.train.checkpoint import list_checkpoints
-    from sheafpolicy.train.config import load_yaml
+    from sheafpolicy.train.recipes import get_recipe
 
     torch.set_num_threads(1)
-    recipes = load_yaml(RECIPES.read_text())
-    for recipe_name in args.recipes:
-        if recipe_name not in recipes:
-            sys.exit(f"unknown recipe {recipe_name!r}; recipes are {sorted(recipes)}")
-        recipe = recipes[recipe_name]
-        data_options = {**recipe.get("env", {}), **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
-        data = dataset(args.root, args.task, data_options, int(recipe["demos"]))
+    try:
+        recipes = {name: get_recipe(name) for name in args.recipes}
+    except ValueError as exc:
+        sys.exit(str(exc))
+    for recipe_name, recipe in recipes.items():
+        data_options = {**recipe.env, **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
+        data = dataset(args.root, args.task, data_options, recipe.demos)
         for method in args.methods:
             run, cpu = train(args.root, args.task, method, recipe_name, recipe, data, args.points)
             for variant in args.variants or VARIANTS[args.task]:
@@ -143,7 +141,7 @@ def main() -> None:
                     wins = sum(bool(r["success"]) for r in rows)
                     add_record({**key, "success": wins / len(rows), "episodes": len(rows),
                                 "ci95": list(wilson_interval(wins, len(rows))),
-                                "train_cpu_s": cpu * step / recipe["steps"]})
+                                "train_cpu_s": cpu * step / recipe.steps})
                     print(f"{args.task}/{variant} {method} {recipe_name} act {executed} step {step}: {wins}/{len(rows)}",
                           flush=True)
     plot(load_records(), args.task)
@@ -165,8 +163,7 @@ def plot(records: list[dict], task: str) -> None:
         lines = sorted({(r["method"], r["recipe"], r["n_action_steps"]) for r in mine if r["variant"] == variant})
         for method, recipe, executed in lines:
             pts = sorted((r["step"], r["success"], *r["ci95"]) for r in mine
-                         if (r["variant"], r["method"], r["recipe"], r["n_action_steps"])
-                         == (variant, method, recipe, executed))
+                         if (r["variant"], r["method"], r["recipe"], r["n_action_steps"]) == (variant, method, recipe, executed))
             steps, rate, lo, hi = zip(*pts)
             line, = ax.plot(steps, rate, marker="o", label=f"{method} / {recipe} / act {executed}")
             ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
