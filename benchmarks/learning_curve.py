@@ -1,7 +1,8 @@
 """Success against training steps, per task, method and recipe: which recipe learns, and where each
 method's curve flattens. Writes ``benchmarks/results/learning_curve.json`` (a list of records
 ``{"task", "variant", "method", "recipe", "n_action_steps", "step", "success", "episodes", "ci95", "train_cpu_s"}``)
-after every evaluation, and ``docs/images/learning_curve_<task>.png``.
+after every evaluation, ``docs/images/learning_curve_<task>.png`` and the task's table in
+docs/training.md (between its ``learning-curve:<task>`` markers; ``--report`` only redraws both).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
         --recipes mlp_h16 [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve]
@@ -25,6 +26,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "learning_curve.json"
+DOC = ROOT / "docs" / "training.md"
+#: a curve has flattened when success at 75% and at 100% of the steps differ by at most this
+FLAT = 0.05
 EVAL_SEED = 555000
 #: evaluation conditions per task variant: name -> (dataset options, evaluation env overrides)
 VARIANTS = {
@@ -101,7 +105,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", required=True, choices=sorted(VARIANTS))
     ap.add_argument("--methods", nargs="+", default=["cdp", "nddp"])
-    ap.add_argument("--recipes", nargs="+", required=True)
+    ap.add_argument("--recipes", nargs="+", default=[])
+    ap.add_argument("--report", action="store_true", help="only redraw the figure and the table from the records")
     ap.add_argument("--variants", nargs="*", help="evaluation conditions (default: all of the task's)")
     ap.add_argument("--episodes", type=int, default=50)
     ap.add_argument("--points", type=int, default=4, help="checkpoints per run (at k / points of the steps)")
@@ -118,8 +123,10 @@ def main() -> None:
     from sheafpolicy.train.recipes import get_recipe
 
     torch.set_num_threads(1)
+    if not args.recipes and not args.report:
+        sys.exit("give --recipes (or --report)")
     try:
-        recipes = {name: get_recipe(name) for name in args.recipes}
+        recipes = {} if args.report else {name: get_recipe(name) for name in args.recipes}
     except ValueError as exc:
         sys.exit(str(exc))
     for recipe_name, recipe in recipes.items():
@@ -145,10 +152,46 @@ def main() -> None:
                     print(f"{args.task}/{variant} {method} {recipe_name} act {executed} step {step}: {wins}/{len(rows)}",
                           flush=True)
     plot(load_records(), args.task)
+    write_table(load_records(), args.task)
+
+
+def _curves(records: list[dict], task: str) -> dict[tuple, list[dict]]:
+    """``(variant, method, recipe, n_action_steps) -> records by step`` for ``task``."""
+    curves: dict[tuple, list[dict]] = {}
+    for r in records:
+        if r["task"] == task:
+            curves.setdefault((r["variant"], r["method"], r["recipe"], r["n_action_steps"]), []).append(r)
+    return {k: sorted(v, key=lambda r: r["step"]) for k, v in sorted(curves.items())}
+
+
+def table(records: list[dict], task: str) -> str:
+    """One row per curve: success (k/n, 95% interval) at each checkpoint, whether it has flattened
+    (75% and 100% of the steps within ``FLAT``), and the training CPU minutes of the whole run."""
+    lines = ["| variant | method | recipe | actions per plan | success at each checkpoint (steps: k/n [95% interval]) "
+             "| flattened (75% vs 100%) | train CPU min |", "|---|---|---|---|---|---|---|"]
+    for (variant, method, recipe, executed), curve in _curves(records, task).items():
+        cells = ", ".join(f"{r['step'] // 1000}k: {round(r['success'] * r['episodes'])}/{r['episodes']} "
+                          f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]" for r in curve)
+        last = curve[-1]
+        at_75 = [r for r in curve if r["step"] * 4 == last["step"] * 3]
+        flat = "-" if not at_75 else ("yes" if abs(at_75[0]["success"] - last["success"]) <= FLAT else "**no**") + (
+            f" ({100 * at_75[0]['success']:.0f}% vs {100 * last['success']:.0f}%)" if at_75 else "")
+        lines.append(f"| {variant} | {method} | {recipe} | {executed} | {cells} | {flat} | {last['train_cpu_s'] / 60:.1f} |")
+    return "\n".join(lines)
+
+
+def write_table(records: list[dict], task: str) -> None:
+    """Replace the block between docs/training.md's ``learning-curve:<task>`` markers with :func:`table`."""
+    start, end = f"<!-- learning-curve:{task}:start -->", f"<!-- learning-curve:{task}:end -->"
+    doc = DOC.read_text()
+    if start in doc and end in doc:
+        head, rest = doc.split(start, 1)
+        DOC.write_text(head + start + "\n" + table(records, task) + "\n" + end + rest.split(end, 1)[1])
 
 
 def plot(records: list[dict], task: str) -> None:
-    """Success (with 95% intervals) against steps: one panel per variant, a line per (method, recipe)."""
+    """Success (with 95% intervals) against steps: one panel per variant, a line per (method, recipe,
+    actions per plan)."""
     import matplotlib
 
     matplotlib.use("Agg")
