@@ -4,6 +4,7 @@ starts is stopped by its pid (``AgentProcesses``) and checked gone."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from pathlib import Path
@@ -286,7 +287,7 @@ class _Inbox(Transport):
         return True
 
     def close(self):
-        pass
+        """Nothing to release: no sockets."""
 
 
 def test_the_runtime_drops_consensus_messages_of_the_wrong_shape_dtype_or_sender(export2):
@@ -316,11 +317,9 @@ def _gone(pids: list[int], timeout: float = 5.0) -> bool:
     while time.monotonic() < end:
         alive = []
         for pid in pids:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, 0)
                 alive.append(pid)
-            except ProcessLookupError:
-                pass
         if not alive:
             return True
         time.sleep(0.05)

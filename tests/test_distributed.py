@@ -10,6 +10,7 @@ deadline whatever happens, so no process outlives it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing
 import os
@@ -94,10 +95,8 @@ def launch(log: Path, *args, nproc: int = 2) -> int:
     launcher = multiprocessing.get_context("fork").Process(target=_launcher, args=(log, nproc, _free_port(), args))
     launcher.start()
     launcher.join(LAUNCH_DEADLINE_S)
-    try:
-        os.killpg(launcher.pid, signal.SIGKILL)  # the launcher's session: its ranks too, should any be left
-    except ProcessLookupError:
-        pass
+    with contextlib.suppress(ProcessLookupError):  # the launcher's session: its ranks too, should any be left
+        os.killpg(launcher.pid, signal.SIGKILL)
     launcher.join()
     if launcher.exitcode == -signal.SIGKILL:
         pytest.fail(f"the ranks did not finish within {LAUNCH_DEADLINE_S} s:\n{log.read_text()[-3000:]}")

@@ -66,7 +66,7 @@ from sheafpolicy.policy.config import MESSAGE_METHODS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text
 from sheafpolicy.train.config import load_config, parse_overrides, read_config_file
 from sheafpolicy.train.device import check_device_name, resolve_device
-from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, get_recipe
+from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, fill_budget, get_recipe
 
 __all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "prepare_dataset", "reproduce", "sweeps_for"]
 
@@ -312,9 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv
     args.out = args.out or f"runs/reproduce_{args.task}"
-    recipe = get_recipe(args.recipe)
-    args.collect_episodes = recipe.demos if args.collect_episodes is None else args.collect_episodes
-    args.steps = recipe.steps if args.steps is None else args.steps
+    fill_budget(args)
     if args.robustness_episodes is None:
         args.robustness_episodes = args.episodes
     for name in ("seeds", "episodes", "robustness_episodes", "collect_episodes", "steps"):

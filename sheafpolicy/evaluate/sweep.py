@@ -54,7 +54,7 @@ from sheafpolicy.graph import GRAPH_NAMES
 from sheafpolicy.policy.config import MAP_KINDS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint
 from sheafpolicy.train.config import load_config
-from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, get_recipe
+from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, fill_budget, get_recipe
 
 __all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "peak_rss_mb", "sweep"]
 
@@ -295,9 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv
     args.out = args.out or f"runs/sweep_{args.task}"
-    recipe = get_recipe(args.recipe)
-    args.steps = recipe.steps if args.steps is None else args.steps
-    args.collect_episodes = recipe.demos if args.collect_episodes is None else args.collect_episodes
+    fill_budget(args)
     started = time.perf_counter()
     try:
         for name in ("seeds", "steps", "collect_episodes", "episodes", "latency_calls"):

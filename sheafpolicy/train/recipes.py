@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-__all__ = ["DEMO_RECIPE", "PROTOCOL_RECIPE", "RECIPES", "Recipe", "get_recipe"]
+__all__ = ["DEMO_RECIPE", "PROTOCOL_RECIPE", "RECIPES", "Recipe", "fill_budget", "get_recipe"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,3 +60,12 @@ def get_recipe(name: str) -> Recipe:
     if name not in RECIPES:
         raise ValueError(f"unknown recipe {name!r}; recipes are {', '.join(sorted(RECIPES))}")
     return RECIPES[name]
+
+
+def fill_budget(args: Any) -> Recipe:
+    """``args.recipe``'s recipe, with ``args.steps`` and ``args.collect_episodes`` (command-line
+    values, ``None`` when not given) set to the recipe's where not given."""
+    recipe = get_recipe(args.recipe)
+    args.steps = recipe.steps if args.steps is None else args.steps
+    args.collect_episodes = recipe.demos if args.collect_episodes is None else args.collect_episodes
+    return recipe
