@@ -92,18 +92,19 @@ def pusht2_without_yaw_feedback_rate(episodes: int, seed: int, **options) -> Rat
 
 
 def pusht2_open_loop_yaw(episodes: int, seed: int, friction: str, speed: float = 0.5, distance: float = 0.10,
-                         half_spacing: float = 0.05) -> np.ndarray:
+                         half_spacing: float = 0.05, **options) -> np.ndarray:
     """Yaw change (degrees) of the T under an open-loop straight push at equal speeds.
 
     For each start (the pusht2 starts whose push runs along the T's axis of symmetry: bar towards
     or away from the arms), both tips are placed touching the T's face at ``+-half_spacing`` from
     its axis; then both commands advance alike at ``speed`` (of the action scale) along the axis
     until the T has moved ``distance`` metres (or the episode ends). Returns one yaw change per
-    such start among ``episodes`` consecutive seeds.
+    such start among ``episodes`` consecutive seeds. ``options``: other pusht2 options
+    (``friction_left=0.2``, ...).
     """
     from sheafpolicy.envs.pusht2 import AWAY_FROM_ARMS, TIP_HEIGHT, PushT2Expert, push_axis
 
-    env = make("pusht2", friction=friction, max_steps=400)
+    env = make("pusht2", friction=friction, max_steps=400, **options)
     radius = env.scene.geometry.tool_radius
     changes = []
     for s in range(seed, seed + episodes):
