@@ -123,7 +123,7 @@ class PushT2Env(MultiArmEnv):
     COMMAND_LOW = np.array([-0.45, -0.45, TIP_HEIGHT, -np.pi / 2])
     COMMAND_HIGH = np.array([0.45, 0.45, TIP_HEIGHT, -np.pi / 2])
 
-    def __init__(self, friction: str = "symmetric", friction_left: float = 0.3, friction_right: float = 0.8,
+    def __init__(self, friction: str = "symmetric", friction_left: float = 0.2, friction_right: float = 0.8,
                  friction_nominal: float = 0.5, t_mass: float = 1.0, object_view: str = "world", **kwargs):
         if friction not in ("symmetric", "asymmetric"):
             raise ValueError(f"friction must be 'symmetric' or 'asymmetric', got {friction!r}")
