@@ -61,13 +61,15 @@ def add_record(record: dict) -> list[dict]:
     return records
 
 
-def dataset(root: Path, task: str, options: dict, demos: int) -> Path:
+def dataset(root: Path, task: str, options: dict, demos: int, action_noise: float, workers: int) -> Path:
     from sheafpolicy.data.collect import collect
 
-    name = "_".join([task, *(f"{k}-{v}" for k, v in sorted(options.items())), f"{demos}demos"])
+    noise = [f"noise-{action_noise}"] if action_noise else []
+    name = "_".join([task, *(f"{k}-{v}" for k, v in sorted(options.items())), *noise, f"{demos}demos"])
     path = root / "data" / f"{name}.zarr"
     if not (path / "zarr.json").exists() or _episodes(path) < demos:
-        collect(task, demos, path, options=options, resume=path.exists(), progress=True)
+        collect(task, demos, path, workers=workers, options=options, resume=path.exists(), progress=True,
+                action_noise=action_noise)
     return path
 
 
@@ -131,7 +133,7 @@ def main() -> None:
         sys.exit(str(exc))
     for recipe_name, recipe in recipes.items():
         data_options = {**recipe.env, **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
-        data = dataset(args.root, args.task, data_options, recipe.demos)
+        data = dataset(args.root, args.task, data_options, recipe.demos, recipe.action_noise, args.workers)
         for method in args.methods:
             run, cpu = train(args.root, args.task, method, recipe_name, recipe, data, args.points)
             for variant in args.variants or VARIANTS[args.task]:

@@ -209,6 +209,29 @@ def test_resume_refuses_another_seed_or_keep_failures(tmp_path, capsys):
     assert buf.attrs["episode_seeds"] == [5, 6]
 
 
+def test_action_noise_moves_the_states_but_stores_the_experts_actions(tmp_path, monkeypatch):
+    """DART: the env executes perturbed actions, the store keeps what the expert chose in each state."""
+    from sheafpolicy.envs.base import MultiArmEnv
+
+    clean = collect("pusht2", 1, tmp_path / "clean.zarr", progress=False, keep_failures=True, options=SHORT)
+    executed = []
+    perturb = MultiArmEnv.perturb_action
+    monkeypatch.setattr(MultiArmEnv, "perturb_action", lambda self, agent, a, std, rng: executed.append(
+        (agent, np.asarray(a).copy())) or perturb(self, agent, a, std, rng))
+    noisy = collect("pusht2", 1, tmp_path / "noisy.zarr", progress=False, keep_failures=True, options=SHORT,
+                    action_noise=0.5)
+    assert noisy.attrs["action_noise"] == 0.5 and clean.attrs["action_noise"] == 0.0
+    np.testing.assert_array_equal(noisy.array("arm0/action"), np.stack([a for g, a in executed if g == "arm0"]))
+    assert not np.allclose(noisy.array("con/state")[1:], clean.array("con/state")[1:])
+    again = collect("pusht2", 1, tmp_path / "again.zarr", progress=False, keep_failures=True, options=SHORT,
+                    action_noise=0.5)
+    np.testing.assert_array_equal(again.array("con/state"), noisy.array("con/state"))  # the noise follows the seed
+    with pytest.raises(ValueError, match="collected with --action-noise 0.5, not 0.2"):
+        collect("pusht2", 2, tmp_path / "noisy.zarr", resume=True, progress=False, action_noise=0.2)
+    with pytest.raises(ValueError, match="--action-noise must be"):
+        collect("pusht2", 1, tmp_path / "bad.zarr", progress=False, action_noise=float("nan"))
+
+
 def test_a_store_being_written_is_locked(tmp_path, capsys):
     from sheafpolicy.data.lock import LockedError, exclusive_lock, store_lock_file
 

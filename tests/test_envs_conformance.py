@@ -111,3 +111,22 @@ def test_hold_action_keeps_the_command_in_either_mode():
         before = env.targets.copy()
         env.step({a: env.hold_action(a) for a in env.agents})
         np.testing.assert_allclose(env.targets, before, atol=1e-9)
+
+
+def test_perturb_action_moves_the_command_alike_in_either_mode():
+    """The same noise draw moves the command by ``std * MAX_STEP * eps`` whatever the action mode,
+    stays in the action space and leaves a gripper as it is."""
+    moves = {}
+    for mode in ("delta", "absolute"):
+        env = make("relay_n", n_arms=3, action_mode=mode, con_view="local")
+        env.reset(seed=0)
+        before = env.targets.copy()
+        hold = env.hold_action("arm1")
+        noisy = env.perturb_action("arm1", hold, 0.5, np.random.default_rng(7))
+        space = env.action_space("arm1")
+        assert space.contains(noisy) and noisy[-1] == hold[-1]
+        env.step({a: noisy if a == "arm1" else env.hold_action(a) for a in env.agents})
+        moves[mode] = env.targets[1] - before[1]
+        assert np.array_equal(env.perturb_action("arm1", hold, 0.0, np.random.default_rng(7)), hold)
+    assert np.abs(moves["delta"]).max() > 1e-3
+    np.testing.assert_allclose(moves["delta"], moves["absolute"], atol=1e-6)

@@ -1,13 +1,14 @@
 """``sheafpolicy collect``: run a task's scripted expert and write a zarr replay buffer.
 
     sheafpolicy collect --task pusht2 --episodes 50 --out pusht2.zarr [--workers 2]
-                        [--seed 0] [--resume] [--keep-failures] [--<task option> VALUE ...]
+                        [--seed 0] [--resume] [--keep-failures] [--action-noise STD] [--<task option> VALUE ...]
 
 Episode ``k`` of the attempt stream runs with seed ``seed + k``; by default only successful
 demonstrations are stored (attempts continue until ``--episodes`` are stored).  Each
 finished episode is appended at once, so an interrupted run keeps every completed episode
-and ``--resume`` continues where it stopped, with the store's ``--seed``, ``--keep-failures``
-and task options (giving others is an error).  Task options (``--friction asymmetric``,
+and ``--resume`` continues where it stopped, with the store's ``--seed``, ``--keep-failures``,
+``--action-noise`` and task options (giving others is an error). ``--action-noise`` executes the
+expert's actions perturbed and stores the clean ones (DART, :func:`run_episode`).  Task options (``--friction asymmetric``,
 ``--n-arms 4``, ``--obs-mode both``, ``--graph chain`` ...) are passed to ``make(task, ...)`` and stored with
 the expert's statistics in the store's attributes.
 
@@ -75,8 +76,14 @@ def episode_keys(obs: dict, con_view: str) -> dict[tuple[str, str], str]:
     return keys
 
 
-def run_episode(task: str, options: dict, seed: int) -> tuple[int, dict, dict[str, np.ndarray]]:
-    """One expert episode: ``(seed, final metrics, {store key: [T, ...]})``."""
+def run_episode(task: str, options: dict, seed: int, action_noise: float = 0.0) -> tuple[int, dict, dict[str, np.ndarray]]:
+    """One expert episode: ``(seed, final metrics, {store key: [T, ...]})``.
+
+    With ``action_noise > 0`` the env executes each expert action perturbed by
+    :meth:`~sheafpolicy.envs.base.MultiArmEnv.perturb_action` (noise drawn from the episode's seed)
+    while the store keeps the expert's own action: demonstrations of how the expert recovers from
+    the states a noisy policy reaches (DART, Laskey et al. 2017).
+    """
     global _ENV
     from sheafpolicy.envs import make, make_expert
 
@@ -90,12 +97,15 @@ def run_episode(task: str, options: dict, seed: int) -> tuple[int, dict, dict[st
     columns: dict[str, list] = {k: [] for k in keys.values()}
     columns.update({f"{a}/action": [] for a in env.possible_agents})
     info = infos["arm0"]
+    noise_rng = np.random.default_rng([seed, 1])
     while env.agents:
         actions = expert.act(env)
         for (agent, sub), key in keys.items():
             columns[key].append(obs[agent][sub])
         for agent, a in actions.items():
             columns[f"{agent}/action"].append(np.asarray(a, np.float32))
+        if action_noise > 0:
+            actions = {agent: env.perturb_action(agent, a, action_noise, noise_rng) for agent, a in actions.items()}
         obs, _, _, _, infos = env.step(actions)
         info = infos["arm0"]
     return seed, info, {k: np.stack(v) for k, v in columns.items()}
@@ -105,7 +115,8 @@ def _run_star(args):
     return run_episode(*args)
 
 
-def store_attrs(task: str, options: dict, seed: int, keep_failures: bool = False) -> tuple[dict, dict]:
+def store_attrs(task: str, options: dict, seed: int, keep_failures: bool = False,
+                action_noise: float = 0.0) -> tuple[dict, dict]:
     """(schema, attrs) of a new store, from the spaces of one env built with ``options``.
 
     Nothing is rendered here: an EGL context in the parent would hang forked workers.
@@ -131,6 +142,7 @@ def store_attrs(task: str, options: dict, seed: int, keep_failures: bool = False
         "action_dims": {a: int(env.action_space(a).shape[0]) for a in env.possible_agents},
         "seed": seed,
         "keep_failures": keep_failures,
+        "action_noise": action_noise,
         "next_seed": seed,
         "episode_seeds": [],
         "expert": {"attempts": 0, "successes": 0, "success_rate": None, "metrics": {}},
@@ -152,21 +164,27 @@ def _summarise(stats: dict, info: dict) -> dict:
 
 
 def collect(task: str, episodes: int, out: str | Path, workers: int = 1, seed: int | None = None, resume: bool = False,
-            keep_failures: bool | None = None, options: dict | None = None, progress: bool = True) -> ReplayBuffer:
+            keep_failures: bool | None = None, options: dict | None = None, progress: bool = True,
+            action_noise: float | None = None) -> ReplayBuffer:
     """Write ``episodes`` expert demonstrations of ``task`` to the store ``out`` (see the module doc).
 
-    seed / keep_failures: ``None`` is 0 / False for a new store and the store's own on ``resume``.
+    seed / keep_failures / action_noise: ``None`` is 0 / False / 0 for a new store and the store's
+    own on ``resume``. ``action_noise``: see :func:`run_episode`.
     """
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    if action_noise is not None and not (np.isfinite(action_noise) and action_noise >= 0):
+        raise ValueError(f"--action-noise must be a finite number >= 0, got {action_noise}")
     out = Path(out)
     with exclusive_lock(store_lock_file(out), f"dataset {out}"):
-        return _collect(task, episodes, out, workers, seed, resume, keep_failures, dict(options or {}), progress)
+        return _collect(task, episodes, out, workers, seed, resume, keep_failures, dict(options or {}), progress,
+                        action_noise)
 
 
-def _reopen(out: Path, task: str, options: dict, seed: int | None, keep_failures: bool | None) -> ReplayBuffer:
+def _reopen(out: Path, task: str, options: dict, seed: int | None, keep_failures: bool | None,
+            action_noise: float | None) -> ReplayBuffer:
     """The store to continue: checked against the given settings, reconciled with its bookkeeping."""
     buf = ReplayBuffer.open(out, mode="a")
     attrs = buf.attrs
@@ -184,6 +202,10 @@ def _reopen(out: Path, task: str, options: dict, seed: int | None, keep_failures
                          "--resume continues it the same way")
     if stored_keep is None:
         buf.update_attrs(keep_failures=bool(keep_failures))
+    stored_noise = float(attrs.get("action_noise", 0.0))  # absent in stores written before it was recorded
+    if action_noise is not None and action_noise != stored_noise:
+        raise ValueError(f"{out} was collected with --action-noise {stored_noise}, not {action_noise}; "
+                         "--resume continues it the same way")
     buf.trim()
     recorded = len(attrs["episode_seeds"])
     if buf.n_episodes > recorded:
@@ -196,15 +218,17 @@ def _reopen(out: Path, task: str, options: dict, seed: int | None, keep_failures
 
 
 def _collect(task: str, episodes: int, out: Path, workers: int, seed: int | None, resume: bool,
-             keep_failures: bool | None, options: dict, progress: bool) -> ReplayBuffer:
+             keep_failures: bool | None, options: dict, progress: bool, action_noise: float | None) -> ReplayBuffer:
     from tqdm import tqdm
 
     if resume and out.exists():
-        buf = _reopen(out, task, options, seed, keep_failures)
+        buf = _reopen(out, task, options, seed, keep_failures, action_noise)
     else:
-        schema, attrs = store_attrs(task, options, 0 if seed is None else seed, bool(keep_failures))
+        schema, attrs = store_attrs(task, options, 0 if seed is None else seed, bool(keep_failures),
+                                    float(action_noise or 0.0))
         buf = ReplayBuffer.create(out, schema, attrs)
     options, keep_failures = buf.attrs["options"], buf.attrs["keep_failures"]
+    action_noise = float(buf.attrs.get("action_noise", 0.0))
     attrs = buf.attrs
     stats, seeds, next_seed = attrs["expert"], list(attrs["episode_seeds"]), int(attrs["next_seed"])
     bar = tqdm(total=episodes, initial=min(buf.n_episodes, episodes), desc=f"collect {task}", disable=not progress)
@@ -212,7 +236,7 @@ def _collect(task: str, episodes: int, out: Path, workers: int, seed: int | None
     pool = ctx.Pool(workers) if workers > 1 else None
     try:
         while buf.n_episodes < episodes:
-            batch = [(task, options, s) for s in range(next_seed, next_seed + max(workers, episodes - buf.n_episodes))]
+            batch = [(task, options, s, action_noise) for s in range(next_seed, next_seed + max(workers, episodes - buf.n_episodes))]
             results = pool.imap(_run_star, batch) if pool else map(_run_star, batch)
             for ep_seed, info, columns in results:
                 next_seed = ep_seed + 1
@@ -244,12 +268,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=None, help="seed of the first attempt (default 0; --resume: the store's)")
     parser.add_argument("--resume", action="store_true", help="continue an existing store")
     parser.add_argument("--keep-failures", action="store_true", default=None, help="store failed episodes too")
+    parser.add_argument("--action-noise", type=float, default=None,
+                        help="execute the expert's actions with Gaussian noise of this std (in units of the "
+                             "command's largest step), store its clean ones (default 0; --resume: the store's)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     args, rest = parser.parse_known_args(list(sys.argv[1:] if argv is None else argv))
     try:
         options = parse_task_options(rest)
         buf = collect(args.task, args.episodes, args.out, args.workers, args.seed, args.resume,
-                      args.keep_failures, options, progress=not args.quiet)
+                      args.keep_failures, options, progress=not args.quiet, action_noise=args.action_noise)
     except USER_ERRORS as err:
         return report("collect", err)
     stats = buf.attrs["expert"]

@@ -321,6 +321,22 @@ class MultiArmEnv(ParallelEnv):
         """The action that keeps ``agent``'s command (and gripper) where it is now."""
         return self.action_from_world(self._index(agent), np.zeros(len(self.ACTUATED)))
 
+    def perturb_action(self, agent: str, action: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
+        """``action`` with its command moved by Gaussian noise, clipped to the action space.
+
+        ``a' = clip(a + std * MAX_STEP * eps)`` with ``eps ~ N(0, I)`` per actuated component
+        (absolute actions, metres / radians), or ``a + std * eps`` (delta actions, whose unit is
+        ``MAX_STEP``): the same perturbation of the command in both modes. A gripper component is
+        left as it is. Used to collect demonstrations off the expert's own path (DART).
+        """
+        i = self._index(agent)
+        out = np.asarray(action, dtype=float).copy()
+        idx = list(self.ACTUATED)
+        scale = self.MAX_STEP[idx] if self.action_mode == "absolute" else np.ones(len(idx))
+        out[:len(idx)] += std * scale * rng.standard_normal(len(idx))
+        space = self.action_space(self.possible_agents[i])
+        return np.clip(out, space.low, space.high).astype(np.float32)
+
     # -- spaces ----------------------------------------------------------------------------
     def observation_space(self, agent: str) -> gymnasium.spaces.Dict:
         self._index(agent)

@@ -17,13 +17,15 @@ __all__ = ["DEMO_RECIPE", "PROTOCOL_RECIPE", "RECIPES", "Recipe", "fill_budget",
 @dataclasses.dataclass(frozen=True)
 class Recipe:
     """``demos`` expert episodes (collection seeds 0..) collected with task options ``env`` (they
-    also hold at evaluation, e.g. ``action_mode``), ``steps`` training steps, ``train``: TrainConfig
-    overrides, the ``policy`` section included."""
+    also hold at evaluation, e.g. ``action_mode``) and ``action_noise`` (``sheafpolicy collect
+    --action-noise``: the expert acts perturbed, its clean actions are stored), ``steps`` training
+    steps, ``train``: TrainConfig overrides, the ``policy`` section included."""
 
     demos: int
     steps: int
     train: dict[str, Any]
     env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    action_noise: float = 0.0
 
 
 _MLP_H16 = {"head": "mlp", "horizon": 16, "n_action_steps": 8, "mlp_width": 256, "mlp_blocks": 3}
@@ -42,6 +44,11 @@ RECIPES: dict[str, Recipe] = {
     "mlp_h16_abs_long": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500,
                                             "policy": {**_MLP_H16, "n_action_steps": 2}},
                                env={"action_mode": "absolute"}),
+    # mlp_h16_abs_long on demonstrations collected with the expert acting perturbed (DART): the
+    # stored clean actions show how it recovers from the states a policy drifts into
+    "mlp_h16_abs_dart": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500,
+                                            "policy": {**_MLP_H16, "n_action_steps": 2}},
+                               env={"action_mode": "absolute"}, action_noise=0.5),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)},
