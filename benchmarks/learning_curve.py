@@ -24,6 +24,8 @@ import resource
 import sys
 from pathlib import Path
 
+from sheafpolicy.envs.pusht2 import ASYMMETRIC_FRICTION
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "learning_curve.json"
 DOC = ROOT / "docs" / "training.md"
@@ -32,7 +34,7 @@ FLAT = 0.05
 EVAL_SEED = 555000
 #: evaluation conditions per task variant: name -> (dataset options, evaluation env overrides)
 VARIANTS = {
-    "pusht2": {"nominal": ({}, {}), "asymmetric": ({}, {"friction": "asymmetric"})},
+    "pusht2": {"nominal": ({}, {}), "asymmetric": ({}, dict(ASYMMETRIC_FRICTION))},
     "transport_n": {"n4": ({"n_arms": 4}, {})},
     "pour2": {"nominal": ({}, {})},
 }

@@ -45,6 +45,10 @@ YAW_SPREAD = np.deg2rad(25.0)
 AWAY_FROM_ARMS = np.array([0.0, 1.0])
 T_GROUP = 2
 #: the arms' tip servos: soft enough that friction and the push point decide how the T turns
+#: the table halves' friction under ``friction="asymmetric"`` (0.3 / 0.8 before 2026-12-17; docs/tasks.md)
+FRICTION_LEFT, FRICTION_RIGHT = 0.2, 0.8
+#: the out-of-distribution condition as env overrides, whatever frictions a dataset's store recorded
+ASYMMETRIC_FRICTION = {"friction": "asymmetric", "friction_left": FRICTION_LEFT, "friction_right": FRICTION_RIGHT}
 #: how con/state shows the T (``object_view``): in the world, or relative to its goal pose
 OBJECT_VIEWS = ("world", "goal")
 PUSHER = TipServo(kp_xy=40.0, kv_xy=4.0, force_xy=4.5)
@@ -123,7 +127,7 @@ class PushT2Env(MultiArmEnv):
     COMMAND_LOW = np.array([-0.45, -0.45, TIP_HEIGHT, -np.pi / 2])
     COMMAND_HIGH = np.array([0.45, 0.45, TIP_HEIGHT, -np.pi / 2])
 
-    def __init__(self, friction: str = "symmetric", friction_left: float = 0.2, friction_right: float = 0.8,
+    def __init__(self, friction: str = "symmetric", friction_left: float = FRICTION_LEFT, friction_right: float = FRICTION_RIGHT,
                  friction_nominal: float = 0.5, t_mass: float = 1.0, object_view: str = "world", **kwargs):
         if friction not in ("symmetric", "asymmetric"):
             raise ValueError(f"friction must be 'symmetric' or 'asymmetric', got {friction!r}")

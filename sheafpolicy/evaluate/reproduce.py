@@ -55,6 +55,7 @@ from typing import Any
 
 from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.envs.properties import wilson_interval
+from sheafpolicy.envs.pusht2 import ASYMMETRIC_FRICTION
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
@@ -87,7 +88,7 @@ def sweeps_for(method: str) -> dict[str, tuple[str, list]]:
 
 
 #: extra evaluation conditions per task: name -> env option overrides.
-CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": {"friction": "asymmetric"}}}
+CONDITIONS = {"pusht2": {"nominal": {}, "asymmetric_friction": dict(ASYMMETRIC_FRICTION)}}
 
 
 def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env_options: dict) -> list[RunJob]:
