@@ -179,10 +179,7 @@ class MultiArmEnv(ParallelEnv):
         self.render_mode = render_mode
         self.possible_agents = [f"arm{i}" for i in range(self.n_arms)]
         self.agents: list[str] = []
-        spec = self.scene_spec()
-        spec.image_size = self.image_size
-        self.scene = Scene(spec)
-        self.n_substeps = max(1, round(1.0 / (self.control_hz * self.scene.model.opt.timestep)))
+        self.build_simulator()
         self.metadata = {"name": self.name, "render_modes": ["rgb_array"], "render_fps": self.control_hz}
         self._rng = np.random.default_rng(seed)
         self._last_con: dict[int, dict[str, np.ndarray]] = {}
@@ -211,6 +208,14 @@ class MultiArmEnv(ParallelEnv):
         unless the task says otherwise). It decides whose tips a partial view shows and is the
         dataset's graph (``collect``), the default training graph."""
         return self._graph
+
+    def build_simulator(self) -> None:
+        """Build what the env simulates, once, after the options are checked: the task's
+        :class:`Scene` (a robosuite task builds its robosuite env instead)."""
+        spec = self.scene_spec()
+        spec.image_size = self.image_size
+        self.scene = Scene(spec)
+        self.n_substeps = max(1, round(1.0 / (self.control_hz * self.scene.model.opt.timestep)))
 
     # -- hooks for tasks ---------------------------------------------------------------
     def scene_spec(self) -> SceneSpec:

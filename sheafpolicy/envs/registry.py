@@ -14,6 +14,7 @@ TASKS: dict[str, tuple[str, str, str]] = {
     "pour2": ("sheafpolicy.envs.pour2", "Pour2Env", "Pour2Expert"),
     "transport_n": ("sheafpolicy.envs.transport", "TransportEnv", "TransportExpert"),
     "relay_n": ("sheafpolicy.envs.relay", "RelayEnv", "RelayExpert"),
+    "lift2": ("sheafpolicy.envs.robosuite_lift2", "Lift2Env", "Lift2Expert"),  # needs robosuite (the sim extra)
 }
 
 
