@@ -281,9 +281,11 @@ class Lift2Expert:
     """State-feedback pot lift: each arm goes above its handle with its fingers across the handle,
     descends, closes; once both have closed for ``CLOSE_STEPS``, both lift at the episode's
     ``speed`` while the arm whose handle is lower lifts faster (its command rises by ``tilt_gain``
-    times its handle's height below the handles' mean, per step; 0 turns the feedback off). ``idle`` arms hold still.
+    times its handle's height below the handles' mean, per step; 0 turns the feedback off). ``idle`` arms hold still (and are not waited for).
 
-    Per episode it draws the lift speed (a fraction of ``MAX_STEP``) and the approach height.
+    Per episode it draws the lift speed (a fraction of ``MAX_STEP``, one for both arms: the mode
+    the arms must agree on) and the approach height. ``speeds=(s0, s1)`` overrides the lift speed
+    per arm (two different ones: what independent sampling of the mode can produce).
     """
 
     CLOSE_STEPS = 10
@@ -291,12 +293,14 @@ class Lift2Expert:
     YAW_TOL = 0.1  # rad
     GRASP_DEPTH = 0.0  # grip site below the handle's site (m)
 
-    def __init__(self, rng: np.random.Generator | None = None, tilt_gain: float = 1.0, idle: tuple[int, ...] = ()):
+    def __init__(self, rng: np.random.Generator | None = None, tilt_gain: float = 1.0, idle: tuple[int, ...] = (),
+                 speeds: tuple[float, float] | None = None):
         self.rng = rng or np.random.default_rng()
-        self.tilt_gain, self.idle = tilt_gain, tuple(idle)
+        self.tilt_gain, self.idle, self.speeds = tilt_gain, tuple(idle), speeds
 
     def reset(self, env: Lift2Env) -> None:
-        self.speed = self.rng.uniform(0.5, 0.9)
+        speed = self.rng.uniform(0.5, 0.9)
+        self.speed = self.speeds or (speed, speed)
         self.above = self.rng.uniform(0.06, 0.10)
         self.phase = ["approach", "approach"]
         self.closed = [0, 0]
@@ -314,7 +318,7 @@ class Lift2Expert:
 
     def act(self, env: Lift2Env) -> dict[str, np.ndarray]:
         actions = {}
-        lifting = all(p == "lift" for p in self.phase)
+        lifting = all(self.phase[arm] == "lift" for arm in range(2) if arm not in self.idle)
         heights = [env.handle_pos(h)[2] for h in range(2)]
         for arm in range(2):
             agent = env.possible_agents[arm]
@@ -340,6 +344,6 @@ class Lift2Expert:
                 if phase == "close" and self.closed[arm] >= self.CLOSE_STEPS:
                     self.phase[arm] = "lift"
                 if lifting:
-                    move[2] = self.speed + self.tilt_gain * (np.mean(heights) - heights[arm]) / env.MAX_STEP[2]
+                    move[2] = self.speed[arm] + self.tilt_gain * (np.mean(heights) - heights[arm]) / env.MAX_STEP[2]
             actions[agent] = env.action_from_world(arm, move, gripper)
         return actions
