@@ -23,7 +23,8 @@ METRIC_LABELS = {
     "in_pot": ("beans in the pot", False),
     "spilled": ("beans spilled", False),
     "rest_err": ("distance from rest (m)", False),
-    "max_tilt": ("max plate tilt (rad)", False),
+    "max_tilt": ("max tilt of the plate / pot (rad)", False),
+    "lift": ("pot lift (m)", False),
     "arm_collision": ("arm-arm collisions", True),
     "steps": ("episode length (steps)", False),
 }
