@@ -92,6 +92,17 @@ def rows(episodes: int, seed: int) -> list[tuple]:
                     at_most(0.20)))
     out.append(("relay_one_arm_4", "relay_n, the best one-arm controller (OneArmCarrier), N = 4", "<= 5%",
                 lambda: rate_row(P.relay_one_arm_rate(4, episodes, seed)), at_most(0.05)))
+    out.append(("expert_lift2", "expert success, lift2 (robosuite TwoArmLift, parallel)", ">= 90%",
+                lambda: rate_row(P.expert_rate("lift2", episodes, seed)), at_least(0.90)))
+    out.append(("lift2_one_arm", "lift2, arm 1 idle, arm 0 lifts its handle", "<= 5%",
+                lambda: rate_row(P.lift2_one_arm_rate(episodes, seed)), at_most(0.05)))
+    out.append(("lift2_no_tilt_feedback", "lift2 expert without its tilt feedback", "< 90% (fails more often)",
+                lambda: rate_row(P.lift2_without_tilt_feedback_rate(episodes, seed)), at_most(0.89)))
+    for feedback in (True, False):
+        out.append((f"lift2_independent_{'feedback' if feedback else 'open_loop'}",
+                    f"lift2 expert, lift speeds drawn independently per arm, tilt feedback {'on' if feedback else 'off'}",
+                    "<= 20% (fails >= 80%)", lambda f=feedback: rate_row(P.lift2_independent_rate(episodes, seed, f)),
+                    at_most(0.20)))
     return out
 
 

@@ -19,7 +19,8 @@ from sheafpolicy.envs.registry import make, make_expert, run_controller_episode
 
 __all__ = ["Rate", "wilson_interval", "controller_rate", "expert_rate", "pusht2_one_arm_rate",
            "pusht2_without_yaw_feedback_rate", "pusht2_open_loop_yaw", "pour2_sides_rate", "transport_split_rate",
-           "relay_independent_rate", "relay_one_arm_rate"]
+           "relay_independent_rate", "relay_one_arm_rate", "lift2_one_arm_rate", "lift2_without_tilt_feedback_rate",
+           "lift2_independent_rate"]
 
 
 def wilson_interval(successes: int, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -157,3 +158,30 @@ def relay_one_arm_rate(n_arms: int, episodes: int, seed: int, **options) -> Rate
     from sheafpolicy.envs.relay import OneArmCarrier
 
     return controller_rate(make("relay_n", n_arms=n_arms, **options), lambda s: OneArmCarrier(), episodes, seed)
+
+
+def lift2_one_arm_rate(episodes: int, seed: int, **options) -> Rate:
+    """The lift2 expert with arm 1 idle and arm 0 lifting its handle regardless (its tilt feedback,
+    which would hold it back to the idle side's height, off)."""
+    from sheafpolicy.envs.robosuite_lift2 import Lift2Expert
+
+    return controller_rate(make("lift2", **options),
+                           lambda s: Lift2Expert(np.random.default_rng(s), idle=(1,), tilt_gain=0.0), episodes, seed)
+
+
+def lift2_without_tilt_feedback_rate(episodes: int, seed: int, **options) -> Rate:
+    """The lift2 expert with its tilt feedback off (``tilt_gain=0``): both arms lift at the agreed speed."""
+    from sheafpolicy.envs.robosuite_lift2 import Lift2Expert
+
+    return controller_rate(make("lift2", **options), lambda s: Lift2Expert(np.random.default_rng(s), tilt_gain=0.0),
+                           episodes, seed)
+
+
+def lift2_independent_rate(episodes: int, seed: int, tilt_feedback: bool = True, **options) -> Rate:
+    """The lift2 expert with each arm drawing its own lift speed, with or without its tilt feedback."""
+    from sheafpolicy.envs.robosuite_lift2 import Lift2Expert
+
+    gain = Lift2Expert.TILT_GAIN if tilt_feedback else 0.0
+    return controller_rate(make("lift2", **options),
+                           lambda s: Lift2Expert(np.random.default_rng(s), tilt_gain=gain, independent=True),
+                           episodes, seed)

@@ -283,24 +283,27 @@ class Lift2Expert:
     ``speed`` while the arm whose handle is lower lifts faster (its command rises by ``tilt_gain``
     times its handle's height below the handles' mean, per step; 0 turns the feedback off). ``idle`` arms hold still (and are not waited for).
 
-    Per episode it draws the lift speed (a fraction of ``MAX_STEP``, one for both arms: the mode
-    the arms must agree on) and the approach height. ``speeds=(s0, s1)`` overrides the lift speed
-    per arm (two different ones: what independent sampling of the mode can produce).
+    Per episode it draws the lift speed (a fraction of ``MAX_STEP`` in ``SPEEDS``, one for both
+    arms: the mode the arms must agree on) and the approach height; ``independent=True`` draws the
+    lift speed per arm (what arms that sample the mode on their own do).
     """
+
+    SPEEDS = (0.5, 0.9)
+    TILT_GAIN = 1.0
 
     CLOSE_STEPS = 10
     REACHED = 0.012  # m
     YAW_TOL = 0.1  # rad
     GRASP_DEPTH = 0.0  # grip site below the handle's site (m)
 
-    def __init__(self, rng: np.random.Generator | None = None, tilt_gain: float = 1.0, idle: tuple[int, ...] = (),
-                 speeds: tuple[float, float] | None = None):
+    def __init__(self, rng: np.random.Generator | None = None, tilt_gain: float = TILT_GAIN, idle: tuple[int, ...] = (),
+                 independent: bool = False):
         self.rng = rng or np.random.default_rng()
-        self.tilt_gain, self.idle, self.speeds = tilt_gain, tuple(idle), speeds
+        self.tilt_gain, self.idle, self.independent = tilt_gain, tuple(idle), independent
 
     def reset(self, env: Lift2Env) -> None:
-        speed = self.rng.uniform(0.5, 0.9)
-        self.speed = self.speeds or (speed, speed)
+        speeds = self.rng.uniform(*self.SPEEDS, 2 if self.independent else 1)
+        self.speed = (speeds[0], speeds[-1])
         self.above = self.rng.uniform(0.06, 0.10)
         self.phase = ["approach", "approach"]
         self.closed = [0, 0]
