@@ -98,11 +98,12 @@ def rows(episodes: int, seed: int) -> list[tuple]:
                 lambda: rate_row(P.lift2_one_arm_rate(episodes, seed)), at_most(0.05)))
     out.append(("lift2_no_tilt_feedback", "lift2 expert without its tilt feedback", "< 90% (fails more often)",
                 lambda: rate_row(P.lift2_without_tilt_feedback_rate(episodes, seed)), at_most(0.89)))
-    for feedback in (True, False):
-        out.append((f"lift2_independent_{'feedback' if feedback else 'open_loop'}",
-                    f"lift2 expert, lift speeds drawn independently per arm, tilt feedback {'on' if feedback else 'off'}",
-                    "<= 20% (fails >= 80%)", lambda f=feedback: rate_row(P.lift2_independent_rate(episodes, seed, f)),
-                    at_most(0.20)))
+    out.append(("lift2_independent_feedback", "lift2 expert, lift speeds drawn independently per arm, tilt feedback on",
+                ">= 90% (the feedback absorbs the mismatch)",
+                lambda: rate_row(P.lift2_independent_rate(episodes, seed, True)), at_least(0.90)))
+    out.append(("lift2_independent_open_loop", "lift2 expert, lift speeds drawn independently per arm, tilt feedback off",
+                "< 90% (fails more often)", lambda: rate_row(P.lift2_independent_rate(episodes, seed, False)),
+                at_most(0.89)))
     return out
 
 

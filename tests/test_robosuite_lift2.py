@@ -56,7 +56,7 @@ def test_spaces_and_observation_layout(env):
 
 
 def test_config_rebuilds_the_env(env):
-    assert env.config == {"env_configuration": "parallel", "tilt_limit": 15.0, "obs_mode": "state",
+    assert env.config == {"env_configuration": "parallel", "tilt_limit": 10.0, "obs_mode": "state",
                           "con_view": "shared", "image_size": 84, "max_steps": 200, "action_mode": "delta",
                           "graph": "complete"}
     assert env.graph_spec == "complete" and env.graph().edges.T.tolist() == [[0, 1]]
@@ -130,14 +130,14 @@ def test_pettingzoo_conformance(options):
 def test_expert_episode_succeeds(options):
     info = run_expert_episode(make("lift2", **options), 3)
     assert info["success"] and info["outcome"] == "success"
-    assert info["lift"] >= 0.10 and info["max_tilt"] < np.radians(15)
+    assert info["lift"] >= 0.10 and info["max_tilt"] < np.radians(10)
 
 
 @pytest.mark.slow
 def test_one_arm_tilts_the_pot(env):
     """arm 1 idle, arm 0 lifts its handle regardless (the tilt feedback would stop it): the pot tips."""
     info = run_controller_episode(env, Lift2Expert(np.random.default_rng(0), idle=(1,), tilt_gain=0.0), 0)
-    assert not info["success"] and info["outcome"] == "tilt" and info["max_tilt"] > np.radians(15)
+    assert not info["success"] and info["outcome"] == "tilt" and info["max_tilt"] > np.radians(env.tilt_limit)
 
 
 @pytest.mark.slow

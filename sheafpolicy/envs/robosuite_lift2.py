@@ -29,7 +29,7 @@ frame) the move from the measured pose to the command. The last component is Mul
 gripper: ``> 0.5`` closes, ``< -0.5`` opens, between keeps.
 
 The episode succeeds (terminates) once the pot is ``LIFT`` (10 cm) above its start while its tilt
-(the angle between its axis and the vertical) has never exceeded ``tilt_limit`` degrees (15 by
+(the angle between its axis and the vertical) has never exceeded ``tilt_limit`` degrees (10 by
 default). It fails at once when the tilt exceeds the limit (``outcome="tilt"``) or when a pot
 lifted by ``DROP_FROM`` falls back below ``DROP_BELOW`` (``"drop"``); else it is truncated at
 ``max_steps`` (``"timeout"``).
@@ -82,7 +82,7 @@ class Lift2Env(MultiArmEnv):
     LIFT = 0.10
     DROP_FROM, DROP_BELOW = 0.03, 0.01
 
-    def __init__(self, env_configuration: str = "parallel", tilt_limit: float = 15.0, obs_mode: str = "state",
+    def __init__(self, env_configuration: str = "parallel", tilt_limit: float = 10.0, obs_mode: str = "state",
                  con_view: str = "shared", image_size: int = 84, max_steps: int | None = None,
                  seed: int | None = None, action_mode: str = "delta", graph: str | None = None,
                  render_size: tuple[int, int] = (240, 320), render_mode: str = "rgb_array"):
@@ -288,7 +288,7 @@ class Lift2Expert:
     lift speed per arm (what arms that sample the mode on their own do).
     """
 
-    SPEEDS = (0.5, 0.9)
+    SPEEDS = (0.1, 0.5)
     TILT_GAIN = 1.0
 
     CLOSE_STEPS = 10
