@@ -430,19 +430,7 @@ class MultiArmEnv(ParallelEnv):
     def step(self, actions: dict):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset()")
-        checked = self._checked_actions(actions)
-        m, d = self.scene.model, self.scene.data
-        ctrl_start = d.ctrl.copy()
-        for agent, a in checked.items():
-            i = self._index(agent)
-            self.apply_action(i, self.action_to_world(i, a))
-        # Servo targets move linearly over the control period (no stop-and-go kicks).
-        ctrl_end = d.ctrl.copy()
-        for k in range(self.n_substeps):
-            d.ctrl[:] = ctrl_start + (k + 1) / self.n_substeps * (ctrl_end - ctrl_start)
-            mujoco.mj_step(m, d)
-            if self.scene.any_arm_contact():
-                self.arm_collision = True
+        self.simulate(self._checked_actions(actions))
         self.t += 1
         self.update_metrics()
         done = bool(self.is_done())
@@ -455,6 +443,21 @@ class MultiArmEnv(ParallelEnv):
             self.agents = []
         return (obs, {a: r for a in agents}, {a: done for a in agents},
                 {a: trunc and not done for a in agents}, {a: dict(info) for a in agents})
+
+    def simulate(self, actions: dict[str, np.ndarray]) -> None:
+        """Apply every agent's checked action and advance the physics by one control step."""
+        m, d = self.scene.model, self.scene.data
+        ctrl_start = d.ctrl.copy()
+        for agent, a in actions.items():
+            i = self._index(agent)
+            self.apply_action(i, self.action_to_world(i, a))
+        # Servo targets move linearly over the control period (no stop-and-go kicks).
+        ctrl_end = d.ctrl.copy()
+        for k in range(self.n_substeps):
+            d.ctrl[:] = ctrl_start + (k + 1) / self.n_substeps * (ctrl_end - ctrl_start)
+            mujoco.mj_step(m, d)
+            if self.scene.any_arm_contact():
+                self.arm_collision = True
 
     def state(self) -> np.ndarray:
         """Centralized view (CDP baseline): every arm's ego state and the world-frame scene state."""

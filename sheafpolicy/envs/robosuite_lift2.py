@@ -213,9 +213,6 @@ class Lift2Env(MultiArmEnv):
         reach = np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
         self.targets[arm] = np.clip(np.clip(command, measured - reach, measured + reach), *self.command_bounds(arm))
 
-    def in_view(self, arm: int, group: str, fields: list[Field]) -> bool:
-        raise NotImplementedError("lift2 has no partial view")
-
     # -- stepping -------------------------------------------------------------------------------
     def osc_action(self, arm: int) -> np.ndarray:
         """robosuite's action ``[7]`` of arm ``arm``: OSC_POSE's move from the measured pose to the
@@ -225,22 +222,12 @@ class Lift2Env(MultiArmEnv):
         turn = Rotation.from_matrix(goal @ self.grip_mat(arm).T).as_rotvec()
         return np.concatenate([move, np.clip(turn / OSC_ROT_MAX, -1.0, 1.0), [self._gripper[arm]]])
 
-    def step(self, actions: dict):
-        if not self.agents:
-            raise RuntimeError("step() called on a finished episode; call reset()")
-        checked = self._checked_actions(actions)
-        for agent, a in checked.items():
+    def simulate(self, actions: dict[str, np.ndarray]) -> None:
+        """Move the commands, then one robosuite step (its OSC runs at 500 Hz inside) toward them."""
+        for agent, a in actions.items():
             i = self._index(agent)
             self.apply_action(i, self.action_to_world(i, a))
         self._obs, _, _, _ = self.robosuite.step(np.concatenate([self.osc_action(i) for i in range(2)]))
-        self.t += 1
-        self.update_metrics()
-        done, trunc = self.is_done(), self.t >= self.max_steps
-        obs, r, info, agents = self._observe(), self.reward(), self.metrics(), self.agents
-        if done or trunc:
-            self.agents = []
-        return (obs, {a: r for a in agents}, {a: done for a in agents},
-                {a: trunc and not done for a in agents}, {a: dict(info) for a in agents})
 
     def _observe(self) -> dict[str, dict[str, np.ndarray]]:
         con = {}
