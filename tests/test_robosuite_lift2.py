@@ -167,3 +167,17 @@ def test_rgb_mode_observes_both_cameras():
     assert not np.array_equal(obs["arm0"]["ego/wrist_rgb"], obs["arm1"]["ego/wrist_rgb"])
     assert env.render().shape == (240, 320, 3)
     env.close()
+
+
+@pytest.mark.slow
+def test_state_mode_renders_the_same_camera_for_videos():
+    """eval / reproduce record videos of state-mode runs: the state env renders agentview too."""
+    state, both = make("lift2", render_size=(48, 64)), make("lift2", obs_mode="both", image_size=16, render_size=(48, 64))
+    state.reset(seed=3)
+    both.reset(seed=3)
+    a, b = state.render(), both.render()
+    assert a.shape == b.shape == (48, 64, 3) and a.std() > 5
+    # the same view, up to the two renderers' settings (0.93 here; an upside-down frame gives -0.11)
+    assert np.corrcoef(a.mean(-1).ravel(), b.mean(-1).ravel())[0, 1] > 0.8
+    state.close()
+    both.close()

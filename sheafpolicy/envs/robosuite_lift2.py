@@ -123,6 +123,7 @@ class Lift2Env(MultiArmEnv):
         self._nominal = [rot_z(yaw) @ NOMINAL_GRIP for yaw in base_yaw]
         self._gripper = np.full(2, -1.0)
         self._obs: dict = {}
+        self._renderer = None  # state mode: made by the first render()
 
     # -- measured state -------------------------------------------------------------------------
     def grip_pos(self, arm: int) -> np.ndarray:
@@ -254,13 +255,22 @@ class Lift2Env(MultiArmEnv):
         return np.ascontiguousarray(self._obs[f"{camera}_image"][::-1])  # robosuite's images are upside down
 
     def render(self) -> np.ndarray:
-        """robosuite's ``agentview`` at ``render_size`` (needs the off-screen renderer: obs_mode rgb / both)."""
-        if self.obs_mode == "state":
-            raise RuntimeError("lift2 renders only with obs_mode='rgb' or 'both' (robosuite's off-screen renderer)")
+        """robosuite's ``agentview`` at ``render_size``, ``[H, W, 3]`` uint8. In ``obs_mode="state"``
+        (no off-screen renderer built) a MuJoCo renderer is made on the first call, so nothing
+        opens an EGL context before ``collect`` forks its workers."""
         h, w = self.render_size
-        return np.ascontiguousarray(self.robosuite.sim.render(camera_name="agentview", height=h, width=w)[::-1])
+        if self.obs_mode != "state":
+            return np.ascontiguousarray(self.robosuite.sim.render(camera_name="agentview", height=h, width=w)[::-1])
+        import mujoco
+
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.robosuite.sim.model._model, h, w)
+        self._renderer.update_scene(self.robosuite.sim.data._data, camera="agentview")
+        return self._renderer.render()
 
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
         self.robosuite.close()
 
 
