@@ -29,6 +29,17 @@ class Recipe:
 
 
 _MLP_H16 = {"head": "mlp", "horizon": 16, "n_action_steps": 8, "mlp_width": 256, "mlp_blocks": 3}
+_ABSOLUTE = {"action_mode": "absolute"}
+# twice mlp_h16_abs's demonstrations and three times its steps (it had not flattened at 8000),
+# re-planning every 2 control steps (training does not depend on it; CDP 56% -> 76% at 24000 steps)
+_LONG = Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500,
+                            "policy": {**_MLP_H16, "n_action_steps": 2}}, env=_ABSOLUTE)
+
+
+def _long_with(**policy: Any) -> Recipe:
+    """``_LONG`` with ``policy`` fields changed."""
+    return dataclasses.replace(_LONG, train={**_LONG.train, "policy": {**_LONG.train["policy"], **policy}})
+
 
 RECIPES: dict[str, Recipe] = {
     # the old demo's network and lr, as in issue 10's check (two [32, 64] U-Nets, horizon 8)
@@ -38,25 +49,21 @@ RECIPES: dict[str, Recipe] = {
     "mlp_h16": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)}),
     # the same with absolute actions (commanded positions) instead of displacements
     "mlp_h16_abs": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200, "policy": dict(_MLP_H16)},
-                          env={"action_mode": "absolute"}),
-    # twice the demonstrations and three times the steps (mlp_h16_abs had not flattened at 8000),
-    # re-planning every 2 control steps (training does not depend on it; CDP 56% -> 76% at 24000 steps)
-    "mlp_h16_abs_long": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500,
-                                            "policy": {**_MLP_H16, "n_action_steps": 2}},
-                               env={"action_mode": "absolute"}),
-    # mlp_h16_abs_long on demonstrations collected with the expert acting perturbed (DART): the
-    # stored clean actions show how it recovers from the states a policy drifts into
-    "mlp_h16_abs_dart": Recipe(600, 24000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 500,
-                                            "policy": {**_MLP_H16, "n_action_steps": 2}},
-                               env={"action_mode": "absolute"}, action_noise=0.5),
+                          env=_ABSOLUTE),
+    "mlp_h16_abs_long": _LONG,
+    # _LONG on demonstrations collected with the expert acting perturbed (DART): the stored clean
+    # actions show how it recovers from the states a policy drifts into (measured worse)
+    "mlp_h16_abs_dart": dataclasses.replace(_LONG, action_noise=0.5),
+    # _LONG with the heads FiLM-conditioned on the raw low-dim observations too (finding 2; worse)
+    "mlp_h16_abs_long_raw": _long_with(raw_lowdim_to_head=True),
+    # _LONG on twice the demonstrations (no better)
+    "mlp_h16_abs_long_1200": dataclasses.replace(_LONG, demos=1200),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
-                                           "policy": dict(_MLP_H16)},
-                               env={"action_mode": "absolute", "object_view": "goal"}),
-    # the demo's: mlp_h16_abs on a budget that fits make demo (< 10 minutes on 2 cores)
-    "mlp_h16_abs_demo": Recipe(300, 4000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
-                                            "policy": {**_MLP_H16, "n_action_steps": 2}},
-                               env={"action_mode": "absolute"}),
+                                           "policy": dict(_MLP_H16)}, env={**_ABSOLUTE, "object_view": "goal"}),
+    # the demo's: _LONG on a budget that fits make demo (< 10 minutes on 2 cores)
+    "mlp_h16_abs_demo": dataclasses.replace(_LONG, demos=300, steps=4000,
+                                            train={**_LONG.train, "warmup_steps": 200}),
 }
 PROTOCOL_RECIPE = "mlp_h16_abs_long"
 DEMO_RECIPE = "mlp_h16_abs_demo"
