@@ -1,6 +1,7 @@
 """lift2 (robosuite TwoArmLift): construction, spaces, PettingZoo conformance, strict options and
 actions, the expert, collect. Skipped where robosuite is not installed (the ``sim`` extra)."""
 
+import os
 import subprocess
 import sys
 
@@ -181,3 +182,18 @@ def test_state_mode_renders_the_same_camera_for_videos():
     assert np.corrcoef(a.mean(-1).ravel(), b.mean(-1).ravel())[0, 1] > 0.8
     state.close()
     both.close()
+
+
+@pytest.mark.slow
+def test_renderers_of_every_kind_close_cleanly_at_exit():
+    """A process that renders our scenes, a state-mode lift2 and robosuite's own off-screen context
+    exits without an EGLError: every renderer is closed before mujoco's and robosuite's EGL exit hooks
+    terminate the display."""
+    code = ("from sheafpolicy.envs import make\n"
+            "for task, options in [('pusht2', {}), ('lift2', {}), ('lift2', {'obs_mode': 'both', 'image_size': 16}),"
+            " ('pusht2', {})]:\n"
+            "    env = make(task, **options); env.reset(seed=0); env.render()\n")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "MUJOCO_GL": "egl"})
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "EGLError" not in run.stderr and "Exception ignored" not in run.stderr, run.stderr[-2000:]

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from sheafpolicy.envs.base import CON_VIEWS, Field, MultiArmEnv, check_option, express, wrap_angle
+from sheafpolicy.envs.scene import close_renderers_at_exit
 
 ENV_CONFIGURATIONS = ("parallel", "opposed")
 #: the grip site of a Panda base with yaw 0 pointing down, fingers closing along the base's y axis
@@ -114,6 +115,8 @@ class Lift2Env(MultiArmEnv):
             use_camera_obs=images, camera_names=list(CAMERAS), camera_heights=self.image_size,
             camera_widths=self.image_size, control_freq=self.control_hz, horizon=10 ** 9, ignore_done=True,
             hard_reset=False, reward_shaping=False)
+        if images:  # robosuite's off-screen context is open: close it before the EGL exit hooks
+            close_renderers_at_exit(self)
         rs = self.robosuite
         m = rs.sim.model
         self._grip_sites = [m.site_name2id(f"gripper{i}_right_grip_site") for i in range(2)]
@@ -265,13 +268,18 @@ class Lift2Env(MultiArmEnv):
 
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.robosuite.sim.model._model, h, w)
+            close_renderers_at_exit(self)
         self._renderer.update_scene(self.robosuite.sim.data._data, camera="agentview")
         return self._renderer.render()
 
     def close(self) -> None:
+        """Free the renderers and robosuite's simulation; a second call does nothing."""
         if self._renderer is not None:
             self._renderer.close()
-        self.robosuite.close()
+            self._renderer = None
+        if self.robosuite is not None:
+            self.robosuite.close()
+            self.robosuite = None
 
 
 class Lift2Expert:

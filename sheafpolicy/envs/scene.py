@@ -23,22 +23,23 @@ ARM_COLOURS = (
 )
 
 
-#: scenes with open renderers, closed at exit before the EGL display they use is terminated
-#: (a renderer freed afterwards by the garbage collector prints an EGLError traceback).
-_SCENES_WITH_RENDERERS: weakref.WeakSet = weakref.WeakSet()
+#: objects with open renderers (scenes, lift2 envs), closed at exit before the EGL display they
+#: use is terminated (a renderer freed afterwards by the garbage collector prints an EGLError traceback).
+_OPEN_RENDERERS: weakref.WeakSet = weakref.WeakSet()
 
 
 def _close_renderers_at_exit() -> None:
-    for scene in list(_SCENES_WITH_RENDERERS):
-        scene.close()
+    for owner in list(_OPEN_RENDERERS):
+        owner.close()
 
 
-def _track_renderers(scene: "Scene") -> None:
-    if not _SCENES_WITH_RENDERERS:
-        # Registered after mujoco's own EGL exit hook (atexit runs last-in first-out), so ours runs first.
-        atexit.unregister(_close_renderers_at_exit)
-        atexit.register(_close_renderers_at_exit)
-    _SCENES_WITH_RENDERERS.add(scene)
+def close_renderers_at_exit(owner) -> None:
+    """Close ``owner`` (anything with ``close()``) at exit, before every EGL exit hook registered so
+    far: mujoco's and robosuite's each terminate the display, and atexit runs last-in first-out,
+    so ours is moved to the end on every call."""
+    atexit.unregister(_close_renderers_at_exit)
+    atexit.register(_close_renderers_at_exit)
+    _OPEN_RENDERERS.add(owner)
 
 
 def ring_bases(n_arms: int, radius: float, start_angle: float = -np.pi / 2) -> list[tuple[float, float, float]]:
@@ -229,7 +230,7 @@ class Scene:
         key = (height, width)
         if key not in self._renderers:
             self._renderers[key] = mujoco.Renderer(self.model, height, width)
-            _track_renderers(self)
+            close_renderers_at_exit(self)
         r = self._renderers[key]
         r.update_scene(self.data, camera=camera)
         return r.render().copy()
