@@ -260,15 +260,22 @@ class MultiArmEnv(ParallelEnv):
         return bool(np.linalg.norm(point[:2] - self.scene.base_pose[arm, :2]) <= g.reach + g.tool)
 
     # -- commands ------------------------------------------------------------------------
+    def measured_command(self, arm: int) -> np.ndarray:
+        """The command ``[4]`` (world) that arm ``arm`` is at now: its measured tool tip and tool elevation."""
+        return np.array([*self.scene.data.site_xpos[self.scene.tip_ids[arm]], self.scene.tool_elevation(arm)])
+
+    def send_command(self, arm: int, command: np.ndarray) -> None:
+        """Hand a clamped command ``[4]`` to arm ``arm``'s servos."""
+        self.scene.command_arm(arm, command[:3], command[3])
+
     def set_command(self, arm: int, command: np.ndarray) -> None:
-        """Clamp ``command (x, y, z, tilt)`` (world) to the bounds and the wind-up limit, store and send it."""
-        tip = self.scene.data.site_xpos[self.scene.tip_ids[arm]]
-        tilt = self.scene.tool_elevation(arm)
-        measured = np.array([*tip, tilt])
+        """Clamp ``command [4]`` (world) to the bounds and within the wind-up limit of
+        :meth:`measured_command`, store and send it."""
+        measured = self.measured_command(arm)
         reach = np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
         cmd = np.clip(np.clip(command, measured - reach, measured + reach), *self.command_bounds(arm))
         self.targets[arm] = cmd
-        self.scene.command_arm(arm, cmd[:3], cmd[3])
+        self.send_command(arm, cmd)
 
     def command_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
         """World-frame bounds ``(low, high)`` of arm ``arm``'s command (``COMMAND_LOW/HIGH``; a task may
@@ -394,12 +401,15 @@ class MultiArmEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         return self._observe(), {a: self.metrics() for a in self.agents}
 
-    def _place(self, rng: np.random.Generator) -> None:
+    def reset_simulation(self, rng: np.random.Generator) -> None:
+        """Reset the physics and place the task's objects (:meth:`reset_task`) with ``rng``."""
         mujoco.mj_resetData(self.scene.model, self.scene.data)
         self.reset_task(rng)
         mujoco.mj_forward(self.scene.model, self.scene.data)
-        tips = self.scene.tips()
-        self.targets = np.array([[*tips[i], self.scene.tool_elevation(i)] for i in range(self.n_arms)])
+
+    def _place(self, rng: np.random.Generator) -> None:
+        self.reset_simulation(rng)
+        self.targets = np.array([self.measured_command(i) for i in range(self.n_arms)])
         self.t = 0
         self._last_con = {}
         self.arm_collision = False

@@ -157,7 +157,7 @@ class Lift2Env(MultiArmEnv):
         return float(np.arctan2(mat[1, 0], mat[0, 0]))
 
     # -- MultiArmEnv hooks --------------------------------------------------------------------
-    def reset_task(self, rng: np.random.Generator) -> None:
+    def reset_simulation(self, rng: np.random.Generator) -> None:
         """robosuite's reset (initial joint noise, pot placement) drawing from ``rng``."""
         rs = self.robosuite
         rs.rng = rs.placement_initializer.rng = rng
@@ -166,14 +166,6 @@ class Lift2Env(MultiArmEnv):
         self.start_z = self.pot_pose()[0][2]
         self.max_tilt, self.max_lift = 0.0, 0.0
         self.outcome = "timeout"
-
-    def _place(self, rng: np.random.Generator) -> None:
-        self.reset_task(rng)
-        self.targets = np.array([[*self.grip_pos(i), self.grip_yaw(i)] for i in range(2)])
-        self.t = 0
-        self._last_con = {}
-        self.update_metrics()
-        self._placed = True
 
     def ego_state(self, arm: int) -> list[Field]:
         return [Field("point3", self.grip_pos(arm), f"arm{arm}"), Field("scalar", quaternion(self.grip_mat(arm))),
@@ -211,11 +203,12 @@ class Lift2Env(MultiArmEnv):
         if abs(command) > 0.5:
             self._gripper[arm] = np.sign(command)
 
-    def set_command(self, arm: int, command: np.ndarray) -> None:
-        """Clamp ``command (x, y, z, yaw)`` to the bounds and the wind-up limit and store it."""
-        measured = np.array([*self.grip_pos(arm), self.grip_yaw(arm)])
-        reach = np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
-        self.targets[arm] = np.clip(np.clip(command, measured - reach, measured + reach), *self.command_bounds(arm))
+    def measured_command(self, arm: int) -> np.ndarray:
+        """The grip site's measured position and yaw ``[4]`` (the command that holds the arm still)."""
+        return np.array([*self.grip_pos(arm), self.grip_yaw(arm)])
+
+    def send_command(self, arm: int, command: np.ndarray) -> None:
+        """Nothing to send: :meth:`simulate` turns ``self.targets`` into OSC actions every step."""
 
     # -- stepping -------------------------------------------------------------------------------
     def osc_action(self, arm: int) -> np.ndarray:
