@@ -61,7 +61,7 @@ def test_sequence_windows_pad_with_edge_frames(store):
     assert ds.meta()["agents"] == ["arm0"]
 
 
-@pytest.mark.parametrize("mode, padded", [("delta", [0, 0]), ("absolute", [102, 204])])
+@pytest.mark.parametrize("mode, padded", [("delta", [0, 0]), ("absolute", [102, 204]), ("relative", [0, 0])])
 def test_action_padding_follows_the_action_mode(tmp_path, mode, padded):
     buf = ReplayBuffer.create(tmp_path / "s.zarr", SCHEMA, {"agents": ["arm0"], "task": "toy", "options": {"action_mode": mode}})
     buf.append_episode(_episode(3, 100))
@@ -70,7 +70,7 @@ def test_action_padding_follows_the_action_mode(tmp_path, mode, padded):
     np.testing.assert_array_equal(last, [[100, 200], [101, 202], [102, 204], padded, padded, padded])
     np.testing.assert_array_equal(ds[0]["action"]["arm0"][0].numpy(), [100, 200])  # before the start: the first action
     assert ds.action_mode == mode
-    assert len(ds.normalizer_data()["action"]["arm0"]) == (4 if mode == "delta" else 3)
+    assert len(ds.normalizer_data()["action"]["arm0"]) == (3 if mode == "absolute" else 4)
     bad = ReplayBuffer.create(tmp_path / "b.zarr", SCHEMA, {"agents": ["arm0"], "task": "toy", "options": {"action_mode": "velocity"}})
     bad.append_episode(_episode(3, 0))
     with pytest.raises(ValueError, match="action_mode must be one of"):

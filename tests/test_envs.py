@@ -171,3 +171,19 @@ def test_pusht2_goal_object_view_holds_the_world_views_information():
         assert np.allclose(g1[0:2], w1[4:6] - w1[0:2], atol=1e-6)
     with pytest.raises(ValueError, match=r"object_view must be one of \('world', 'goal'\), got 'arm'"):
         make("pusht2", object_view="arm")
+
+
+def test_pusht2_without_force_sensing_leaves_the_stretch_out_of_ego():
+    """``force_sensing=False``: ``ego/eef`` is the tip alone, the stretch (command - tip) is gone."""
+    sensed, blind = make("pusht2"), make("pusht2", force_sensing=False)
+    assert blind.observation_space("arm0")["ego/eef"].shape == (2,)
+    for seed in (0, 1):
+        s, b = sensed.reset(seed=seed)[0], blind.reset(seed=seed)[0]
+        step = {a: np.array([0.5, 0.5], np.float32) for a in sensed.agents}
+        s, b = sensed.step(step)[0], blind.step(step)[0]
+        for agent in ("arm0", "arm1"):
+            np.testing.assert_allclose(b[agent]["ego/eef"], s[agent]["ego/eef"][:2], atol=1e-6)
+            assert np.abs(s[agent]["ego/eef"][2:]).max() > 1e-3  # the stretch it leaves out is there
+            np.testing.assert_allclose(b[agent]["con/state"], s[agent]["con/state"], atol=1e-6)
+    with pytest.raises(ValueError, match="force_sensing must be true or false, got 'no'"):
+        make("pusht2", force_sensing="no")

@@ -12,6 +12,7 @@ VARIANTS = [
     ("pusht2", {"friction": "asymmetric"}),
     ("pusht2", {"con_view": "local", "con_noise": 0.01, "con_dropout": 0.2}),
     ("pusht2", {"action_mode": "absolute", "con_view": "local"}),
+    ("pusht2", {"action_mode": "relative", "con_view": "local"}),
     ("pusht2", {"obs_mode": "both", "image_size": 16}),
     ("pour2", {"n_beans": 4}),
     ("pour2", {"n_beans": 4, "con_view": "local", "action_mode": "absolute"}),
@@ -93,19 +94,38 @@ def test_step_checks_every_action_before_applying_any():
         env.step({"arm0": np.zeros(2), "arm1": np.zeros(2), "arm7": np.zeros(2)})
 
 
+@pytest.mark.parametrize("mode", ["absolute", "relative"])
 @pytest.mark.parametrize("con_view", ["shared", "local"])
-def test_absolute_actions_match_delta_actions(con_view):
-    """An expert's episode is the same whether its commands arrive as moves or as targets."""
+def test_target_actions_match_delta_actions(con_view, mode):
+    """An expert's episode is the same whether its commands arrive as moves, as targets or as
+    targets relative to the measured tip."""
     from sheafpolicy.envs import run_expert_episode
 
     delta = run_expert_episode(make("pusht2", con_view=con_view), 3)
-    absolute = run_expert_episode(make("pusht2", con_view=con_view, action_mode="absolute"), 3)
-    assert delta["success"] and absolute["success"]
-    assert absolute["pos_err"] == pytest.approx(delta["pos_err"], abs=1e-6)
+    other = run_expert_episode(make("pusht2", con_view=con_view, action_mode=mode), 3)
+    assert delta["success"] and other["success"]
+    assert other["pos_err"] == pytest.approx(delta["pos_err"], abs=1e-6)
 
 
-def test_hold_action_keeps_the_command_in_either_mode():
-    for mode in ("delta", "absolute"):
+@pytest.mark.parametrize("con_view", ["shared", "local"])
+def test_relative_action_is_the_offset_from_the_measured_tip(con_view):
+    """``action_mode="relative"``: the command becomes the measured tip plus the action (rotated out
+    of the agent's frame), and the action space is the wind-up box."""
+    env = make("pusht2", action_mode="relative", con_view=con_view)
+    env.reset(seed=1)
+    measured = [env.measured_command(i) for i in range(2)]
+    offset = np.array([0.03, -0.05])
+    env.step({"arm0": offset, "arm1": np.zeros(2)})
+    yaw = env.frame(0)[2]
+    world = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]) @ offset
+    np.testing.assert_allclose(env.targets[0][:2], measured[0][:2] + world, atol=1e-6)
+    np.testing.assert_allclose(env.targets[1][:2], measured[1][:2], atol=1e-6)  # zeros: the command at the tip
+    space = env.action_space("arm0")
+    assert np.all(space.high >= env.WINDUP - 1e-6) and np.all(space.high <= np.sqrt(2) * env.WINDUP + 1e-6)
+
+
+def test_hold_action_keeps_the_command_in_every_mode():
+    for mode in ("delta", "absolute", "relative"):
         env = make("pour2", n_beans=4, action_mode=mode, con_view="local")
         env.reset(seed=0)
         before = env.targets.copy()
@@ -113,11 +133,11 @@ def test_hold_action_keeps_the_command_in_either_mode():
         np.testing.assert_allclose(env.targets, before, atol=1e-9)
 
 
-def test_perturb_action_moves_the_command_alike_in_either_mode():
+def test_perturb_action_moves_the_command_alike_in_every_mode():
     """The same noise draw moves the command by ``std * MAX_STEP * eps`` whatever the action mode,
     stays in the action space and leaves a gripper as it is."""
     moves = {}
-    for mode in ("delta", "absolute"):
+    for mode in ("delta", "absolute", "relative"):
         env = make("relay_n", n_arms=3, action_mode=mode, con_view="local")
         env.reset(seed=0)
         before = env.targets.copy()
@@ -130,3 +150,4 @@ def test_perturb_action_moves_the_command_alike_in_either_mode():
         assert np.array_equal(env.perturb_action("arm1", hold, 0.0, np.random.default_rng(7)), hold)
     assert np.abs(moves["delta"]).max() > 1e-3
     np.testing.assert_allclose(moves["delta"], moves["absolute"], atol=1e-6)
+    np.testing.assert_allclose(moves["delta"], moves["relative"], atol=1e-6)

@@ -7,7 +7,9 @@ Actions past the episode's end depend on the dataset's action mode (the store's
 
 * ``"delta"`` (displacements): the hold action, zeros -- repeating the last displacement would
   teach the policy to keep moving after the task is done;
-* ``"absolute"`` (target positions): the last action repeated, i.e. holding the last target.
+* ``"absolute"`` (target positions): the last action repeated, i.e. holding the last target;
+* ``"relative"`` (targets as offsets from the measured tip): zeros, the tip's own position --
+  repeating the last offset would keep pushing with the last force.
 
 Actions before the start repeat the first action (Diffusion Policy's convention; they are never
 executed). Item ``k``::
@@ -29,8 +31,11 @@ from torch.utils.data import Dataset
 
 from sheafpolicy.data.replay_buffer import ReplayBuffer
 
-#: how a task's actions are read: displacements of the arm, or target positions.
-ACTION_MODES = ("delta", "absolute")
+#: how a task's actions are read: displacements of the arm, target positions, or targets relative
+#: to the measured tip (``sheafpolicy.envs.base.ACTION_MODES``; not imported, the data layer needs no simulator)
+ACTION_MODES = ("delta", "absolute", "relative")
+#: the modes whose hold / release action past an episode's end is zeros
+ZERO_PADDED = ("delta", "relative")
 
 
 def action_mode(meta: dict) -> str:
@@ -108,16 +113,16 @@ class SequenceDataset(Dataset):
 
     def _action_window(self, agent: str, k: int) -> torch.Tensor:
         actions = self.arrays[f"{agent}/action"][self.indices[k]].astype(np.float32)
-        if self.action_mode == "delta":
-            actions[self.past_end[k]] = 0.0  # hold still after the episode's end
+        if self.action_mode in ZERO_PADDED:
+            actions[self.past_end[k]] = 0.0  # hold still (delta) or let go (relative) after the episode's end
         return self._tensor(actions)
 
     def normalizer_data(self) -> dict:
         """Every step of every episode, in the nesting of an item: ``[T_total, ...]`` tensors. For
-        ``"delta"`` actions a zero row is appended: the hold action is a training target (the
-        padding), so the action range must contain it."""
+        zero-padded actions (``ZERO_PADDED``) a zero row is appended: the padding is a training
+        target, so the action range must contain it."""
         actions = {a: self.arrays[f"{a}/action"] for a in self.agents}
-        if self.action_mode == "delta":
+        if self.action_mode in ZERO_PADDED:
             actions = {a: np.concatenate([x, np.zeros_like(x[:1])]) for a, x in actions.items()}
         return {
             "obs": {a: {sub: self._tensor(self.arrays[key]) for sub, key in self.obs_keys[a].items()}

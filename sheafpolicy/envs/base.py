@@ -25,8 +25,11 @@ Actions are in the same frame as the observation. Each arm has a *command* ``(x,
 (tool-tip target and tool elevation) that its servos track; a task moves some of its components
 (``ACTUATED``). ``action_mode="delta"`` (default): an action in ``[-1, 1]`` moves the command by
 ``MAX_STEP`` per unit; ``"absolute"``: the action is the commanded components themselves (metres,
-radians). Either way the command is kept within ``COMMAND_LOW..COMMAND_HIGH`` and within
-``WINDUP`` of the measured tip (no wind-up when an arm is blocked). A task with ``GRIPPER``
+radians); ``"relative"``: the action is the command's offset from the measured tip
+(:meth:`MultiArmEnv.measured_command`; metres, radians), which for a compliant tip is the spring's
+stretch, so the force it pushes with is ``kp * action``. Every mode keeps the command within
+``COMMAND_LOW..COMMAND_HIGH`` and within ``WINDUP`` of the measured tip (no wind-up when an arm
+is blocked). A task with ``GRIPPER``
 has one more action component, last, the same in both modes: ``> 0.5`` closes the arm's gripper,
 ``< -0.5`` opens it, anything between keeps it as it is (so ``hold_action`` keeps it too).
 """
@@ -44,7 +47,7 @@ from sheafpolicy.envs.scene import Scene, SceneSpec
 
 OBS_MODES = ("state", "rgb", "both")
 CON_VIEWS = ("shared", "local", "partial")
-ACTION_MODES = ("delta", "absolute")
+ACTION_MODES = ("delta", "absolute", "relative")
 
 
 def check_option(name: str, value, *, integer: bool = False, low: float | None = None, high: float | None = None,
@@ -271,11 +274,14 @@ class MultiArmEnv(ParallelEnv):
     def set_command(self, arm: int, command: np.ndarray) -> None:
         """Clamp ``command [4]`` (world) to the bounds and within the wind-up limit of
         :meth:`measured_command`, store and send it."""
-        measured = self.measured_command(arm)
-        reach = np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
+        measured, reach = self.measured_command(arm), self.command_reach()
         cmd = np.clip(np.clip(command, measured - reach, measured + reach), *self.command_bounds(arm))
         self.targets[arm] = cmd
         self.send_command(arm, cmd)
+
+    def command_reach(self) -> np.ndarray:
+        """How far ``[4]`` a command may lead the measured one (the wind-up limit; tilt 5x ``WINDUP``)."""
+        return np.array([self.WINDUP] * 3 + [5 * self.WINDUP])
 
     def command_bounds(self, arm: int) -> tuple[np.ndarray, np.ndarray]:
         """World-frame bounds ``(low, high)`` of arm ``arm``'s command (``COMMAND_LOW/HIGH``; a task may
@@ -289,7 +295,12 @@ class MultiArmEnv(ParallelEnv):
             action_world = action_world[:-1]
         cmd = self.targets[arm].copy()
         idx = list(self.ACTUATED)
-        cmd[idx] = cmd[idx] + self.MAX_STEP[idx] * action_world if self.action_mode == "delta" else action_world
+        if self.action_mode == "delta":
+            cmd[idx] = cmd[idx] + self.MAX_STEP[idx] * action_world
+        elif self.action_mode == "relative":
+            cmd[idx] = self.measured_command(arm)[idx] + action_world
+        else:
+            cmd[idx] = action_world
         self.set_command(arm, cmd)
 
     # -- frames --------------------------------------------------------------------------
@@ -298,7 +309,7 @@ class MultiArmEnv(ParallelEnv):
         return tuple(self.scene.base_pose[arm]) if self.con_view != "shared" else (0.0, 0.0, 0.0)
 
     def _to_frame(self, arm: int, a: np.ndarray, inverse: bool) -> np.ndarray:
-        """Rotate (delta) or move (absolute) the action's x, y between the world and ``arm``'s frame."""
+        """Rotate (delta, relative) or move (absolute) the action's x, y between the world and ``arm``'s frame."""
         x0, y0, yaw = self.frame(arm)
         a = np.asarray(a, dtype=float).copy()
         c, s = np.cos(yaw), np.sin(-yaw if inverse else yaw)
@@ -320,9 +331,11 @@ class MultiArmEnv(ParallelEnv):
         ``MAX_STEP * delta_world`` (world frame, unitless, clipped to [-1, 1]): what an expert emits.
         ``gripper`` is the last component of a ``GRIPPER`` task's action (0 keeps the gripper)."""
         delta = np.clip(np.asarray(delta_world, dtype=float), -1.0, 1.0)
+        idx = list(self.ACTUATED)
         if self.action_mode == "absolute":
-            idx = list(self.ACTUATED)
             delta = self.targets[arm][idx] + self.MAX_STEP[idx] * delta
+        elif self.action_mode == "relative":
+            delta = self.targets[arm][idx] + self.MAX_STEP[idx] * delta - self.measured_command(arm)[idx]
         action = self._to_frame(arm, delta, inverse=True)
         if self.GRIPPER:
             action = np.append(action, gripper)
@@ -337,14 +350,14 @@ class MultiArmEnv(ParallelEnv):
         """``action`` with its command moved by Gaussian noise, clipped to the action space.
 
         ``a' = clip(a + std * MAX_STEP * eps)`` with ``eps ~ N(0, I)`` per actuated component
-        (absolute actions, metres / radians), or ``a + std * eps`` (delta actions, whose unit is
+        (absolute and relative actions, metres / radians), or ``a + std * eps`` (delta actions, whose unit is
         ``MAX_STEP``): the same perturbation of the command in both modes. A gripper component is
         left as it is. Used to collect demonstrations off the expert's own path (DART).
         """
         i = self._index(agent)
         out = np.asarray(action, dtype=float).copy()
         idx = list(self.ACTUATED)
-        scale = self.MAX_STEP[idx] if self.action_mode == "absolute" else np.ones(len(idx))
+        scale = np.ones(len(idx)) if self.action_mode == "delta" else self.MAX_STEP[idx]
         out[:len(idx)] += std * scale * rng.standard_normal(len(idx))
         space = self.action_space(self.possible_agents[i])
         return np.clip(out, space.low, space.high).astype(np.float32)
@@ -370,14 +383,16 @@ class MultiArmEnv(ParallelEnv):
         return self._obs_spaces[agent]
 
     def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        """``[-1, 1]^A`` (delta) or the command bounds in the agent's frame (absolute); one object per agent."""
+        """``[-1, 1]^A`` (delta), the command bounds (absolute) or the wind-up box ``+-command_reach``
+        (relative) in the agent's frame; one object per agent."""
         i = self._index(agent)
         if agent not in self._action_spaces:
             idx = list(self.ACTUATED)
             if self.action_mode == "delta":
                 low, high = -np.ones(len(idx)), np.ones(len(idx))
             else:  # the box around the world bounds' corners, seen from the agent's frame
-                lo, hi = (bound[idx] for bound in self.command_bounds(i))
+                reach = self.command_reach()[idx]
+                lo, hi = (bound[idx] for bound in self.command_bounds(i)) if self.action_mode == "absolute" else (-reach, reach)
                 corners = np.array(np.meshgrid(*[[lo[k], hi[k]] for k in range(len(idx))])).reshape(len(idx), -1).T
                 local = np.array([self._to_frame(i, c, inverse=True) for c in corners])
                 low, high = local.min(0), local.max(0)

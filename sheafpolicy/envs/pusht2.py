@@ -128,7 +128,8 @@ class PushT2Env(MultiArmEnv):
     COMMAND_HIGH = np.array([0.45, 0.45, TIP_HEIGHT, -np.pi / 2])
 
     def __init__(self, friction: str = "symmetric", friction_left: float = FRICTION_LEFT, friction_right: float = FRICTION_RIGHT,
-                 friction_nominal: float = 0.5, t_mass: float = 1.0, object_view: str = "world", **kwargs):
+                 friction_nominal: float = 0.5, t_mass: float = 1.0, object_view: str = "world",
+                 force_sensing: bool = True, **kwargs):
         if friction not in ("symmetric", "asymmetric"):
             raise ValueError(f"friction must be 'symmetric' or 'asymmetric', got {friction!r}")
         fl, fr, fn = (check_option(nm, v, low=T_FRICTION, high=5.0) for nm, v in (
@@ -136,11 +137,13 @@ class PushT2Env(MultiArmEnv):
         self.t_mass = check_option("t_mass", t_mass, low=0.0, low_open=True, high=20.0)
         if object_view not in OBJECT_VIEWS:
             raise ValueError(f"object_view must be one of {OBJECT_VIEWS}, got {object_view!r}")
-        self.object_view = object_view
+        if not isinstance(force_sensing, bool):
+            raise ValueError(f"force_sensing must be true or false, got {force_sensing!r}")
+        self.object_view, self.force_sensing = object_view, force_sensing
         self.friction = friction
         self.mu = (fl, fr) if friction == "asymmetric" else (fn, fn)
         self.task_options = dict(friction=friction, friction_left=fl, friction_right=fr, friction_nominal=fn,
-                                 t_mass=self.t_mass, object_view=object_view)
+                                 t_mass=self.t_mass, object_view=object_view, force_sensing=force_sensing)
         kwargs.setdefault("n_arms", 2)
         if kwargs["n_arms"] != 2:
             raise ValueError(f"pusht2 has exactly 2 arms, got n_arms={kwargs['n_arms']}")
@@ -181,8 +184,13 @@ class PushT2Env(MultiArmEnv):
         self.max_yaw_err = 0.0
 
     def ego_state(self, arm: int) -> list[Field]:
-        """Own tip and own commanded tip relative to it (the spring's stretch: the push force / ``kp_xy``)."""
+        """Own tip and, with ``force_sensing``, own commanded tip relative to it (the spring's stretch:
+        the push force / ``kp_xy``). The stretch is the last command minus the tip, so a policy can
+        read its own previous action off it (the copycat shortcut of behaviour cloning);
+        ``force_sensing=False`` leaves it out."""
         tip = self.scene.data.site_xpos[self.scene.tip_ids[arm], :2].copy()
+        if not self.force_sensing:
+            return [Field("point2", tip)]
         return [Field("point2", tip), Field("vector2", self.targets[arm][:2] - tip)]
 
     def con_fields(self) -> list[Field]:

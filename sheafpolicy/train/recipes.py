@@ -58,6 +58,12 @@ RECIPES: dict[str, Recipe] = {
     "mlp_h16_abs_long_raw": _long_with(raw_lowdim_to_head=True),
     # _LONG on twice the demonstrations (no better)
     "mlp_h16_abs_long_1200": dataclasses.replace(_LONG, demos=1200),
+    # _LONG with each command given as its offset from the measured tip (action_mode="relative"):
+    # for pusht2's compliant tips the action is the spring's stretch, so the push force itself
+    "mlp_h16_rel_long": dataclasses.replace(_LONG, env={"action_mode": "relative"}),
+    # _LONG without pusht2's spring stretch in ego/eef (force_sensing=False): the stretch is the last
+    # command minus the tip, from which a policy can copy its previous action
+    "mlp_h16_abs_long_nostretch": dataclasses.replace(_LONG, env={**_ABSOLUTE, "force_sensing": False}),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)}, env={**_ABSOLUTE, "object_view": "goal"}),
