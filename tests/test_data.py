@@ -77,6 +77,24 @@ def test_action_padding_follows_the_action_mode(tmp_path, mode, padded):
         SequenceDataset(tmp_path / "b.zarr", horizon=4, n_obs_steps=2, n_action_steps=2)
 
 
+@pytest.mark.parametrize("mode", ["delta", "absolute"])
+def test_windows_to_the_episode_end_condition_on_every_step(tmp_path, mode):
+    """Diffusion Policy's sampler never conditions on an episode's last ``horizon - n_obs_steps -
+    n_action_steps + 1`` steps; ``pad_to_end=True`` makes every step the current observation of
+    exactly one window, its actions past the end padded as the action mode says."""
+    buf = ReplayBuffer.create(tmp_path / "s.zarr", SCHEMA, {"agents": ["arm0"], "task": "toy", "options": {"action_mode": mode}})
+    buf.append_episode(_episode(10, 0))
+    buf.append_episode(_episode(12, 100))
+    kw = dict(horizon=6, n_obs_steps=2, n_action_steps=2)
+    default, to_end = SequenceDataset(tmp_path / "s.zarr", **kw), SequenceDataset(tmp_path / "s.zarr", **kw, pad_to_end=True)
+    current = lambda ds: [int(ds[k]["obs"]["arm0"]["ego/eef"][-1, 0]) for k in range(len(ds))]  # noqa: E731
+    assert current(to_end) == [*range(10), *range(100, 112)]
+    assert current(default) == [*range(10 - 3), *range(100, 112 - 3)]  # 6 - 2 - 2 + 1 = 3 steps left out per episode
+    last = to_end[9]  # current step 9, the first episode's last
+    hold = [0, 0] if mode == "delta" else [9, 18]
+    np.testing.assert_array_equal(last["action"]["arm0"].numpy(), [[8, 16], [9, 18], hold, hold, hold, hold])
+
+
 def test_bad_window_arguments(store):
     with pytest.raises(ValueError, match="n_obs_steps"):
         SequenceDataset(store, horizon=4, n_obs_steps=3, n_action_steps=3)

@@ -1,7 +1,11 @@
 """Fixed-length training windows over a replay buffer (Diffusion Policy's sequence sampler).
 
 A window of ``horizon`` steps may start ``n_obs_steps - 1`` steps before an episode and end
-``n_action_steps - 1`` steps after it; observations outside the episode repeat its edge frame.
+``n_action_steps - 1`` steps after it (Diffusion Policy's sampler), so the episode's last
+``horizon - n_obs_steps - n_action_steps + 1`` steps are never a window's current observation;
+with ``pad_to_end=True`` windows run on until the last step is one, every step of an episode
+being the current observation of exactly one window. Observations outside the episode repeat
+its edge frame.
 Actions past the episode's end depend on the dataset's action mode (the store's
 ``options["action_mode"]``, ``"delta"`` when absent):
 
@@ -57,7 +61,7 @@ class SequenceDataset(Dataset):
     """``torch`` dataset of windows (see the module docstring); loads the store into memory."""
 
     def __init__(self, path_or_buffer: str | os.PathLike | ReplayBuffer, horizon: int, n_obs_steps: int,
-                 n_action_steps: int, agents: list[str] | None = None):
+                 n_action_steps: int, agents: list[str] | None = None, pad_to_end: bool = False):
         buf = path_or_buffer if isinstance(path_or_buffer, ReplayBuffer) else ReplayBuffer.open(path_or_buffer)
         if not (horizon >= 1 and 1 <= n_obs_steps <= horizon and 1 <= n_action_steps
                 and n_obs_steps - 1 + n_action_steps <= horizon):
@@ -73,6 +77,7 @@ class SequenceDataset(Dataset):
             raise ValueError(f"agents {sorted(unknown) or agents} not in the store (it has {stored_agents})")
         self.buffer, self.agents = buf, agents
         self.horizon, self.n_obs_steps, self.n_action_steps = horizon, n_obs_steps, n_action_steps
+        self.pad_to_end = pad_to_end
         self.obs_keys = {a: _agent_keys(buf.keys, a) for a in agents}
         needed = {k for a in agents for k in self.obs_keys[a].values()} | {f"{a}/action" for a in agents}
         self.arrays = {k: buf.array(k) for k in needed}
@@ -82,7 +87,8 @@ class SequenceDataset(Dataset):
     def _window_indices(self, ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``[N, horizon]`` store rows of every window (edge rows repeated as padding) and the
         ``[N, horizon]`` mask of the steps past the episode's end."""
-        pad_before, pad_after = self.n_obs_steps - 1, self.n_action_steps - 1
+        pad_before = self.n_obs_steps - 1
+        pad_after = self.horizon - self.n_obs_steps if self.pad_to_end else self.n_action_steps - 1
         rows, past = [], []
         starts = np.concatenate([[0], ends[:-1]])
         offsets = np.arange(self.horizon)

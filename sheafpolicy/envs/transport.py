@@ -150,7 +150,8 @@ class TransportEnv(MultiArmEnv):
         self.yaw_err = float(abs(wrap_angle(yaw - self.yaw0)))
         self.max_tilt, self.max_yaw = max(self.max_tilt, tilt), max(self.max_yaw, self.yaw_err)
         self.zone_entered |= bool(np.linalg.norm(pos[:2]) < self.plate_radius + self.zone_radius)
-        self.placed = pos[2] < PLATE_HALF_THICK + 0.01 * self.scale
+        self.height = float(pos[2] - PLATE_HALF_THICK)
+        self.placed = self.height < 0.01 * self.scale
 
     def is_done(self) -> bool:
         return self.pos_err <= self.pos_tol and self.placed
@@ -160,7 +161,7 @@ class TransportEnv(MultiArmEnv):
                 and not self.arm_collision and not self.zone_entered)
 
     def metrics(self) -> dict:
-        return dict(pos_err=self.pos_err, max_tilt=self.max_tilt, max_yaw_err=self.max_yaw,
+        return dict(pos_err=self.pos_err, height=self.height, max_tilt=self.max_tilt, max_yaw_err=self.max_yaw,
                     zone_entered=bool(self.zone_entered), arm_collision=bool(self.arm_collision),
                     success=self.success())
 
@@ -170,7 +171,9 @@ class TransportEnv(MultiArmEnv):
 
 class TransportExpert:
     """Carry the plate: lift, sideways to ``y = side * DETOUR_Y`` (north or south, drawn per
-    episode), east along that line to the goal's x, to the goal, set down.
+    episode), east along that line to the goal's x, to the goal, set down: within ``SET_DOWN``
+    of the goal (unit scale) the plate glides straight to the goal on the table, so its height
+    falls with its distance to the goal instead of dropping behind a sharp trigger.
 
     The phase is read off the plate's position (state feedback).  Every arm moves its tip by
     the same plate displacement from where the arms' formation (mean of tip minus grasp
@@ -180,6 +183,7 @@ class TransportExpert:
     """
 
     SPEED = 0.5  # of MAX_STEP
+    SET_DOWN = 0.05  # m: the glide's length (the trigger was 0.5 POS_TOL = 1 cm before 2026-12-17)
 
     def __init__(self, rng: np.random.Generator | None = None, sides: list[float] | None = None):
         self.rng = rng or np.random.default_rng()
@@ -195,7 +199,7 @@ class TransportExpert:
         """The plate displacement ``[3]`` this control step for a carry on ``side``."""
         side_y = side * env.detour_y
         slack = 0.01 * env.scale
-        if env.pos_err <= env.pos_tol * 0.5:  # above the goal: set it down
+        if env.pos_err <= self.SET_DOWN * env.scale:  # near the goal: glide down onto it
             target = np.array([*env.goal, PLATE_HALF_THICK])
         elif pos[2] < env.carry_z - 2 * slack and pos[0] < 0.0:  # at the start: lift
             target = np.array([pos[0], pos[1], env.carry_z])

@@ -85,7 +85,7 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
     from sheafpolicy.train.distributed import Distributed
     from sheafpolicy.train.trainer import Trainer, seed_everything
 
-    dataset = SequenceDataset(str(data), **policy_window(config))
+    dataset = SequenceDataset(str(data), **policy_window(config), pad_to_end=config.windows_to_episode_end)
     meta = dataset.meta()
     if meta.get("task") != config.task:
         raise ValueError(f"the dataset {data} holds task {meta.get('task')!r}, not --task {config.task!r}")

@@ -106,6 +106,11 @@ class TrainConfig:
     eval_every: int = 0
     eval_episodes: int = 5
     keep_checkpoints: int = 2
+    # Diffusion Policy's sampler lets a window run at most n_action_steps - 1 steps past an
+    # episode's end, so an episode's last horizon - n_obs_steps - n_action_steps + 1 steps (the
+    # final approach, where short episodes decide success) are never a window's current
+    # observation; true lets windows run on to the end, actions past it padded (docs/training.md).
+    windows_to_episode_end: bool = False
     # DataLoader worker processes for image datasets (low-dim ones sit on the device and need none);
     # None: 0 on the CPU (the workers would take the training's cores), min(4, cores - 1) on a GPU.
     num_workers: int | None = None

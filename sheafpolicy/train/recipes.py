@@ -64,6 +64,13 @@ RECIPES: dict[str, Recipe] = {
     # _LONG without pusht2's spring stretch in ego/eef (force_sensing=False): the stretch is the last
     # command minus the tip, from which a policy can copy its previous action
     "mlp_h16_abs_long_nostretch": dataclasses.replace(_LONG, env={**_ABSOLUTE, "force_sensing": False}),
+    # _LONG conditioned on the current observation only (n_obs_steps=1): two frames show the tips'
+    # velocity, from which a policy can extrapolate its next command instead of reading the task
+    "mlp_h16_abs_long_obs1": _long_with(n_obs_steps=1),
+    # _LONG with training windows that run to each episode's end: with Diffusion Policy's sampler
+    # the last 14 steps of every episode (horizon 16, 2 observation frames, 2 executed actions)
+    # are never a current observation
+    "mlp_h16_abs_long_to_end": dataclasses.replace(_LONG, train={**_LONG.train, "windows_to_episode_end": True}),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)}, env={**_ABSOLUTE, "object_view": "goal"}),
