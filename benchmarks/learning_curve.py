@@ -139,7 +139,7 @@ def main() -> None:
         for method in args.methods:
             run, cpu = train(args.root, args.task, method, recipe_name, recipe, data, args.points)
             for variant in args.variants or VARIANTS[args.task]:
-                overrides = VARIANTS[args.task][variant][1]
+                overrides = {**recipe.eval_env, **VARIANTS[args.task][variant][1]}
                 for step, ckpt in list_checkpoints(run):
                     executed = args.n_action_steps or recipe.train["policy"]["n_action_steps"]
                     key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name,

@@ -187,3 +187,20 @@ def test_pusht2_without_force_sensing_leaves_the_stretch_out_of_ego():
             np.testing.assert_allclose(b[agent]["con/state"], s[agent]["con/state"], atol=1e-6)
     with pytest.raises(ValueError, match="force_sensing must be true or false, got 'no'"):
         make("pusht2", force_sensing="no")
+
+
+def test_pusht2_goal_yaw_spread_turns_the_goal_only():
+    """``goal_yaw_spread_deg``: the goal (and what yaw errors are measured against) is turned by up to
+    that much from the T's start; 0 draws nothing, so the default's starts are unchanged."""
+    plain, zero, spread = make("pusht2"), make("pusht2", goal_yaw_spread_deg=0.0), make("pusht2", goal_yaw_spread_deg=8.0)
+    offsets = []
+    for seed in range(12):
+        p, z, s = (e.reset(seed=seed)[0]["arm0"]["con/state"] for e in (plain, zero, spread))
+        np.testing.assert_array_equal(p, z)
+        np.testing.assert_allclose(s[:6], p[:6], atol=1e-6)  # the T and the goal's position as without spread
+        t_yaw, goal_yaw = spread.t_pose()[1], spread.yaw0
+        offsets.append(np.rad2deg(np.arctan2(np.sin(goal_yaw - t_yaw), np.cos(goal_yaw - t_yaw))))
+        assert spread.yaw_err == pytest.approx(abs(np.deg2rad(offsets[-1])), abs=1e-6)
+    assert max(np.abs(offsets)) <= 8.0 and np.std(offsets) > 1.0
+    with pytest.raises(ValueError, match="goal_yaw_spread_deg"):
+        make("pusht2", goal_yaw_spread_deg=20.0)

@@ -125,3 +125,24 @@ def test_sweep_baseline_uses_the_sweeps_start_states(tmp_path):
     write_csv(list(reversed(rows)), tmp_path / "eval" / "nominal" / "episodes.csv")
     assert _success_on_first(tmp_path, "nominal", 2) == 0.5  # episodes 0 and 1, whatever the row order
     assert _success_on_first(tmp_path, "nominal", 4) == 0.75
+
+
+def test_a_recipes_eval_env_is_what_its_policies_are_evaluated_on(tmp_path):
+    """A recipe that collects from a wider start distribution (``eval_env``) is evaluated on the task's
+    own: the dataset records the collection's options, every evaluation the recipe's ``eval_env``."""
+    from sheafpolicy.data import ReplayBuffer
+    from sheafpolicy.envs import make
+    from sheafpolicy.train.recipes import RECIPES
+
+    for name, recipe in RECIPES.items():  # every eval_env sets its options back to the task's defaults
+        defaults = make("pusht2").config
+        assert all(defaults[k] == v for k, v in recipe.eval_env.items()), name
+    out = tmp_path / "rep"
+    argv = ["--task", "pusht2", "--out", str(out), "--methods", "cdp", "--seeds", "1", "--episodes", "1",
+            "--collect-episodes", "2", "--steps", "2", "--workers", "1", "--recipe", "mlp_h16_abs_long_yawspread",
+            "--env-option", "max_steps=4", "batch_size=4", "policy.num_inference_steps=2", "progress=false"]
+    assert reproduce_main(argv) == 0
+    assert ReplayBuffer.open(out / "dataset.zarr").attrs["options"]["goal_yaw_spread_deg"] == 8.0
+    for condition in ("nominal", "asymmetric_friction"):
+        env = json.loads((out / "cdp" / "seed_0" / "eval" / condition / "summary.json").read_text())["env"]
+        assert env["goal_yaw_spread_deg"] == 0.0 and env["max_steps"] == 4, condition

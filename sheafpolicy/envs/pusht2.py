@@ -9,7 +9,9 @@ how hard each arm pushes and on the friction under it. ``friction="asymmetric"``
 halves of the table (``x < 0`` and ``x > 0``) different friction (the paper's out-of-distribution
 case: the block looks the same but turns towards the rougher side under equal pushes).
 
-The goal is a translation of the T (goal yaw = initial yaw). Start poses: the T's bar faces the
+The goal is a translation of the T (goal yaw = initial yaw; ``goal_yaw_spread_deg`` turns the
+goal by up to that many degrees from the T's initial yaw, a wider start distribution for
+demonstrations that must show the orientation feedback correcting an error). Start poses: the T's bar faces the
 arms, faces away from them, or is turned sideways (yaw 0, 90, 180 or 270 degrees, give or take
 ``YAW_SPREAD``), and the goal lies along the T's axis nearest "away from the arms".
 
@@ -129,12 +131,14 @@ class PushT2Env(MultiArmEnv):
 
     def __init__(self, friction: str = "symmetric", friction_left: float = FRICTION_LEFT, friction_right: float = FRICTION_RIGHT,
                  friction_nominal: float = 0.5, t_mass: float = 1.0, object_view: str = "world",
-                 force_sensing: bool = True, **kwargs):
+                 force_sensing: bool = True, goal_yaw_spread_deg: float = 0.0, **kwargs):
         if friction not in ("symmetric", "asymmetric"):
             raise ValueError(f"friction must be 'symmetric' or 'asymmetric', got {friction!r}")
         fl, fr, fn = (check_option(nm, v, low=T_FRICTION, high=5.0) for nm, v in (
             ("friction_left", friction_left), ("friction_right", friction_right), ("friction_nominal", friction_nominal)))
         self.t_mass = check_option("t_mass", t_mass, low=0.0, low_open=True, high=20.0)
+        self.goal_yaw_spread = np.deg2rad(check_option("goal_yaw_spread_deg", goal_yaw_spread_deg, low=0.0,
+                                                       high=np.rad2deg(MAX_YAW_TOL)))
         if object_view not in OBJECT_VIEWS:
             raise ValueError(f"object_view must be one of {OBJECT_VIEWS}, got {object_view!r}")
         if not isinstance(force_sensing, bool):
@@ -143,7 +147,8 @@ class PushT2Env(MultiArmEnv):
         self.friction = friction
         self.mu = (fl, fr) if friction == "asymmetric" else (fn, fn)
         self.task_options = dict(friction=friction, friction_left=fl, friction_right=fr, friction_nominal=fn,
-                                 t_mass=self.t_mass, object_view=object_view, force_sensing=force_sensing)
+                                 t_mass=self.t_mass, object_view=object_view, force_sensing=force_sensing,
+                                 goal_yaw_spread_deg=float(goal_yaw_spread_deg))
         kwargs.setdefault("n_arms", 2)
         if kwargs["n_arms"] != 2:
             raise ValueError(f"pusht2 has exactly 2 arms, got n_arms={kwargs['n_arms']}")
@@ -173,11 +178,14 @@ class PushT2Env(MultiArmEnv):
         heading = np.arctan2(axis[1], axis[0]) + rng.uniform(-HEADING_SPREAD, HEADING_SPREAD)
         dist = rng.uniform(0.1, 0.16)
         self.goal = pos + dist * np.array([np.cos(heading), np.sin(heading)])
-        self.yaw0 = yaw0
+        # the goal's yaw (what yaw errors are measured against); drawn only when spread, so that the
+        # default's random stream is unchanged
+        self.yaw0 = float(wrap_angle(yaw0 + rng.uniform(-self.goal_yaw_spread, self.goal_yaw_spread))
+                          if self.goal_yaw_spread > 0 else yaw0)
         d.qpos[self.t_qadr: self.t_qadr + 3] = [pos[0], pos[1], T_HALF_HEIGHT]
         d.qpos[self.t_qadr + 3: self.t_qadr + 7] = [np.cos(yaw0 / 2), 0, 0, np.sin(yaw0 / 2)]
         d.mocap_pos[self.goal_mocap] = [self.goal[0], self.goal[1], 0]
-        d.mocap_quat[self.goal_mocap] = [np.cos(yaw0 / 2), 0, 0, np.sin(yaw0 / 2)]
+        d.mocap_quat[self.goal_mocap] = [np.cos(self.yaw0 / 2), 0, 0, np.sin(self.yaw0 / 2)]
         for i, x in enumerate((-0.2, 0.2)):
             rest = np.array([x + rng.uniform(-0.03, 0.03), -0.3 + rng.uniform(-0.02, 0.02), TIP_HEIGHT])
             self.scene.set_arm(i, rest, -np.pi / 2)

@@ -144,7 +144,7 @@ def run_demo(out: Path, budget: DemoBudget, workers: int = 2, device: str = "aut
     t = time.perf_counter()
     jobs = {
         m: EvalJob.make(out / m, budget.eval_episodes, video_dir=out / m / "eval" / "videos" if m == "latenttom" else None,
-                        device=device)
+                        device=device, env_overrides=RECIPE.eval_env)
         for m in METHODS
     }
     summaries = {}

@@ -202,7 +202,7 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     data = out / "dataset.zarr"
     prepare_dataset(args, data)
-    env_options = parse_env_options(args.env_option)
+    env_options = {**get_recipe(args.recipe).eval_env, **parse_env_options(args.env_option)}
     conditions = {name: {**env_options, **extra} for name, extra in CONDITIONS.get(args.task, {"nominal": {}}).items()}
     jobs = _plan(args, out, data, conditions, env_options)
     if args.backend == "ray":

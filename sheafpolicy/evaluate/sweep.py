@@ -204,7 +204,8 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                 base = {**get_recipe(args.recipe).train, "task": args.task, "method": method, "data": str(data)}
                 config = load_config(args.config, overrides, base=base)
                 print(f"== N={n} {method} {graph} {maps} seed {seed}: train ({config.steps} steps) -> {run_dir}")
-                job = RunJob(method, seed, str(run_dir), config.to_dict(), (Evaluation("nominal", args.episodes, args.workers),))
+                job = RunJob(method, seed, str(run_dir), config.to_dict(), (Evaluation(
+                    "nominal", args.episodes, args.workers, env_overrides=tuple(sorted(get_recipe(args.recipe).eval_env.items()))),))
                 seconds = run_training(job)
                 summary = run_evaluation(job, job.evaluations[0])
                 per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],

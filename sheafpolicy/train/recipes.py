@@ -19,13 +19,16 @@ class Recipe:
     """``demos`` expert episodes (collection seeds 0..) collected with task options ``env`` (they
     also hold at evaluation, e.g. ``action_mode``) and ``action_noise`` (``sheafpolicy collect
     --action-noise``: the expert acts perturbed, its clean actions are stored), ``steps`` training
-    steps, ``train``: TrainConfig overrides, the ``policy`` section included."""
+    steps, ``train``: TrainConfig overrides, the ``policy`` section included. ``eval_env``: task
+    options that evaluation sets back (demonstrations from a wider start distribution than the
+    task's, e.g. ``goal_yaw_spread_deg``, are evaluated on the task's own)."""
 
     demos: int
     steps: int
     train: dict[str, Any]
     env: dict[str, Any] = dataclasses.field(default_factory=dict)
     action_noise: float = 0.0
+    eval_env: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 _MLP_H16 = {"head": "mlp", "horizon": 16, "n_action_steps": 8, "mlp_width": 256, "mlp_blocks": 3}
@@ -71,6 +74,11 @@ RECIPES: dict[str, Recipe] = {
     # the last 14 steps of every episode (horizon 16, 2 observation frames, 2 executed actions)
     # are never a current observation
     "mlp_h16_abs_long_to_end": dataclasses.replace(_LONG, train={**_LONG.train, "windows_to_episode_end": True}),
+    # _LONG on pusht2 demonstrations whose goal is turned up to 8 deg from the T's start: the expert's
+    # orientation feedback then shows how to correct a yaw error, which on the task's own starts it
+    # keeps within about 1 deg; evaluated on the task's starts (goal yaw = initial yaw)
+    "mlp_h16_abs_long_yawspread": dataclasses.replace(_LONG, env={**_ABSOLUTE, "goal_yaw_spread_deg": 8.0},
+                                                      eval_env={"goal_yaw_spread_deg": 0.0}),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)}, env={**_ABSOLUTE, "object_view": "goal"}),
