@@ -171,9 +171,7 @@ class TransportEnv(MultiArmEnv):
 
 class TransportExpert:
     """Carry the plate: lift, sideways to ``y = side * DETOUR_Y`` (north or south, drawn per
-    episode), east along that line to the goal's x, to the goal, set down: within ``SET_DOWN``
-    of the goal (unit scale) the plate glides straight to the goal on the table, so its height
-    falls with its distance to the goal instead of dropping behind a sharp trigger.
+    episode), east along that line to the goal's x, to the goal, set down.
 
     The phase is read off the plate's position (state feedback).  Every arm moves its tip by
     the same plate displacement from where the arms' formation (mean of tip minus grasp
@@ -183,7 +181,6 @@ class TransportExpert:
     """
 
     SPEED = 0.5  # of MAX_STEP
-    SET_DOWN = 0.05  # m: the glide's length (the trigger was 0.5 POS_TOL = 1 cm before 2026-12-17)
 
     def __init__(self, rng: np.random.Generator | None = None, sides: list[float] | None = None):
         self.rng = rng or np.random.default_rng()
@@ -199,7 +196,7 @@ class TransportExpert:
         """The plate displacement ``[3]`` this control step for a carry on ``side``."""
         side_y = side * env.detour_y
         slack = 0.01 * env.scale
-        if env.pos_err <= self.SET_DOWN * env.scale:  # near the goal: glide down onto it
+        if env.pos_err <= env.pos_tol * 0.5:  # above the goal: set it down
             target = np.array([*env.goal, PLATE_HALF_THICK])
         elif pos[2] < env.carry_z - 2 * slack and pos[0] < 0.0:  # at the start: lift
             target = np.array([pos[0], pos[1], env.carry_z])

@@ -79,6 +79,8 @@ RECIPES: dict[str, Recipe] = {
     # keeps within about 1 deg; evaluated on the task's starts (goal yaw = initial yaw)
     "mlp_h16_abs_long_yawspread": dataclasses.replace(_LONG, env={**_ABSOLUTE, "goal_yaw_spread_deg": 8.0},
                                                       eval_env={"goal_yaw_spread_deg": 0.0}),
+    # mlp_h16_abs_long_to_end trained half as long again (transport_n had not flattened at 24000 steps)
+    "mlp_h16_abs_to_end_36k": dataclasses.replace(_LONG, steps=36000, train={**_LONG.train, "windows_to_episode_end": True}),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)}, env={**_ABSOLUTE, "object_view": "goal"}),
