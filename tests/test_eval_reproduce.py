@@ -8,6 +8,7 @@ import re
 import pytest
 
 from sheafpolicy.evaluate.reproduce import main as reproduce_main
+from sheafpolicy.train.recipes import PROTOCOL_RECIPE
 
 
 def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
@@ -20,7 +21,7 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
     assert set(first) == {"nddp", "latenttom_sl"} and set(first["nddp"]) == {"0", "1"}
     assert set(first["nddp"]["0"]["eval"]) == {"nominal", "asymmetric_friction"}
     text = (out / "results.md").read_text()
-    assert "## asymmetric_friction" in text and "recipe mlp_h16_abs_long" in text
+    assert "## asymmetric_friction" in text and f"recipe {PROTOCOL_RECIPE}, " in text
     # success pooled over both seeds' episodes, with its Wilson interval
     assert "success, all episodes (95% CI)" in text and re.search(r"\b[0-4]/4 \[\d+%, \d+%\]", text)
     for figure in ("training_curves.png", "success.png", "consensus_pca_nddp.png", "consensus_pca_latenttom_sl.png",

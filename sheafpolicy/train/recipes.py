@@ -79,6 +79,11 @@ RECIPES: dict[str, Recipe] = {
     # keeps within about 1 deg; evaluated on the task's starts (goal yaw = initial yaw)
     "mlp_h16_abs_long_yawspread": dataclasses.replace(_LONG, env={**_ABSOLUTE, "goal_yaw_spread_deg": 8.0},
                                                       eval_env={"goal_yaw_spread_deg": 0.0}),
+    # mlp_h16_abs_long_to_end on twice and four times the demonstrations
+    "mlp_h16_abs_long_to_end_1200": dataclasses.replace(_LONG, demos=1200,
+                                                        train={**_LONG.train, "windows_to_episode_end": True}),
+    "mlp_h16_abs_long_to_end_2400": dataclasses.replace(_LONG, demos=2400,
+                                                        train={**_LONG.train, "windows_to_episode_end": True}),
     # mlp_h16_abs_long_to_end trained half as long again (transport_n had not flattened at 24000 steps)
     "mlp_h16_abs_to_end_36k": dataclasses.replace(_LONG, steps=36000, train={**_LONG.train, "windows_to_episode_end": True}),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
@@ -88,7 +93,9 @@ RECIPES: dict[str, Recipe] = {
     "mlp_h16_abs_demo": dataclasses.replace(_LONG, demos=300, steps=4000,
                                             train={**_LONG.train, "warmup_steps": 200}),
 }
-PROTOCOL_RECIPE = "mlp_h16_abs_long"
+#: since 2026-12-17 (mlp_h16_abs_long before): the same, with windows that reach each episode's end
+#: (transport_n's CDP 0/50 -> 28/50 at 24000 steps; pusht2's within the noise; docs/training.md)
+PROTOCOL_RECIPE = "mlp_h16_abs_long_to_end"
 DEMO_RECIPE = "mlp_h16_abs_demo"
 
 
