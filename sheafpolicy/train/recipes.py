@@ -44,6 +44,12 @@ def _long_with(**policy: Any) -> Recipe:
     return dataclasses.replace(_LONG, train={**_LONG.train, "policy": {**_LONG.train["policy"], **policy}})
 
 
+# _LONG with training windows that run to each episode's end: with Diffusion Policy's sampler the
+# last 13 steps of every episode (horizon 16, 2 observation frames, 2 executed actions) are never a
+# current observation
+_TO_END = dataclasses.replace(_LONG, train={**_LONG.train, "windows_to_episode_end": True})
+
+
 RECIPES: dict[str, Recipe] = {
     # the old demo's network and lr, as in issue 10's check (two [32, 64] U-Nets, horizon 8)
     "unet_h8": Recipe(120, 6000, {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50,
@@ -70,22 +76,17 @@ RECIPES: dict[str, Recipe] = {
     # _LONG conditioned on the current observation only (n_obs_steps=1): two frames show the tips'
     # velocity, from which a policy can extrapolate its next command instead of reading the task
     "mlp_h16_abs_long_obs1": _long_with(n_obs_steps=1),
-    # _LONG with training windows that run to each episode's end: with Diffusion Policy's sampler
-    # the last 14 steps of every episode (horizon 16, 2 observation frames, 2 executed actions)
-    # are never a current observation
-    "mlp_h16_abs_long_to_end": dataclasses.replace(_LONG, train={**_LONG.train, "windows_to_episode_end": True}),
+    "mlp_h16_abs_long_to_end": _TO_END,
     # _LONG on pusht2 demonstrations whose goal is turned up to 8 deg from the T's start: the expert's
     # orientation feedback then shows how to correct a yaw error, which on the task's own starts it
     # keeps within about 1 deg; evaluated on the task's starts (goal yaw = initial yaw)
     "mlp_h16_abs_long_yawspread": dataclasses.replace(_LONG, env={**_ABSOLUTE, "goal_yaw_spread_deg": 8.0},
                                                       eval_env={"goal_yaw_spread_deg": 0.0}),
-    # mlp_h16_abs_long_to_end on twice and four times the demonstrations
-    "mlp_h16_abs_long_to_end_1200": dataclasses.replace(_LONG, demos=1200,
-                                                        train={**_LONG.train, "windows_to_episode_end": True}),
-    "mlp_h16_abs_long_to_end_2400": dataclasses.replace(_LONG, demos=2400,
-                                                        train={**_LONG.train, "windows_to_episode_end": True}),
-    # mlp_h16_abs_long_to_end trained half as long again (transport_n had not flattened at 24000 steps)
-    "mlp_h16_abs_to_end_36k": dataclasses.replace(_LONG, steps=36000, train={**_LONG.train, "windows_to_episode_end": True}),
+    # _TO_END on twice and four times the demonstrations
+    "mlp_h16_abs_long_to_end_1200": dataclasses.replace(_TO_END, demos=1200),
+    "mlp_h16_abs_long_to_end_2400": dataclasses.replace(_TO_END, demos=2400),
+    # _TO_END trained half as long again (transport_n had not flattened at 24000 steps)
+    "mlp_h16_abs_to_end_36k": dataclasses.replace(_TO_END, steps=36000),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
     "mlp_h16_abs_goal": Recipe(300, 8000, {"batch_size": 64, "lr": 1e-3, "warmup_steps": 200,
                                            "policy": dict(_MLP_H16)}, env={**_ABSOLUTE, "object_view": "goal"}),
