@@ -1,15 +1,17 @@
 """Success against training steps, per task, method and recipe: which recipe learns, and where each
 method's curve flattens. Writes ``benchmarks/results/learning_curve.json`` (a list of records
-``{"task", "variant", "method", "recipe", "n_action_steps", "step", "success", "episodes", "ci95", "train_cpu_s"}``)
-after every evaluation, ``docs/images/learning_curve_<task>.png`` and the task's table in
+``{"task", "variant", "method", "recipe", "n_action_steps", "seed", "step", "success", "episodes", "ci95",
+"train_cpu_s"}``; a record without ``seed`` is seed 0) after every evaluation, ``docs/images/learning_curve_<task>.png`` and the task's table in
 docs/training.md (between its ``learning-curve:<task>`` markers; ``--report`` only redraws both).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
-        --recipes mlp_h16 [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve]
+        --recipes mlp_h16 [--seeds 0 1 2] [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve]
 
 Recipes are :data:`sheafpolicy.train.recipes.RECIPES` (demonstrations, task options, steps and
-TrainConfig overrides). Each (task, variant, method, recipe) is one training with a checkpoint at
-every ``steps / points``; each checkpoint is evaluated on ``--episodes`` unseen starts (seeds
+TrainConfig overrides). Each (task, method, recipe, training seed) is one training with a checkpoint
+at every ``steps / points``, evaluated in every variant of the task; ``latenttom_sl`` trains nothing of
+its own: it is the ``latenttom`` run evaluated with sheaf-Laplacian consensus at inference (the two
+methods train identically); each checkpoint is evaluated on ``--episodes`` unseen starts (seeds
 555000..), executing ``--n-action-steps`` actions per plan (default: the recipe's; training does
 not depend on it, so one training serves every value). Everything is resumable: the datasets, the runs (their checkpoints) and the records.
 Training runs on one torch thread, so ``train_cpu_s`` is the CPU time of one core.
@@ -81,17 +83,19 @@ def _episodes(path: Path) -> int:
     return ReplayBuffer.open(path).n_episodes
 
 
-def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Path, points: int) -> tuple[Path, float]:
-    """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory and CPU seconds."""
+def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Path, points: int,
+          seed: int) -> tuple[Path, float]:
+    """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory
+    (``<method>`` for seed 0, ``<method>_seed<k>`` for the others) and CPU seconds."""
     from sheafpolicy.train.cli import train_run
     from sheafpolicy.train.checkpoint import list_checkpoints
     from sheafpolicy.train.config import load_config
 
     steps = recipe.steps
-    run = root / "runs" / task / recipe_name / method
+    run = root / "runs" / task / recipe_name / (method if seed == 0 else f"{method}_seed{seed}")
     every = steps // points
     overrides = dict(recipe.train)
-    config = load_config(None, [], base=dict(task=task, method=method, data=str(data), steps=steps, seed=0,
+    config = load_config(None, [], base=dict(task=task, method=method, data=str(data), steps=steps, seed=seed,
                                               checkpoint_every=every, keep_checkpoints=points + 1, progress=True,
                                               **overrides))
     cpu_file = run / "train_cpu_s.json"
@@ -110,6 +114,7 @@ def main() -> None:
     ap.add_argument("--task", required=True, choices=sorted(VARIANTS))
     ap.add_argument("--methods", nargs="+", default=["cdp", "nddp"])
     ap.add_argument("--recipes", nargs="+", default=[])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0], help="training seeds (default 0)")
     ap.add_argument("--report", action="store_true", help="only redraw the figure and the table from the records")
     ap.add_argument("--variants", nargs="*", help="evaluation conditions (default: all of the task's)")
     ap.add_argument("--episodes", type=int, default=50)
@@ -136,51 +141,58 @@ def main() -> None:
     for recipe_name, recipe in recipes.items():
         data_options = {**recipe.env, **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
         data = dataset(args.root, args.task, data_options, recipe.demos, recipe.action_noise, args.workers)
-        for method in args.methods:
-            run, cpu = train(args.root, args.task, method, recipe_name, recipe, data, args.points)
+        for seed, method in ((seed, method) for seed in args.seeds for method in args.methods):
+            trained = "latenttom" if method == "latenttom_sl" else method
+            run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed)
             for variant in args.variants or VARIANTS[args.task]:
                 overrides = {**recipe.eval_env, **VARIANTS[args.task][variant][1]}
                 for step, ckpt in list_checkpoints(run):
                     executed = args.n_action_steps or recipe.train["policy"]["n_action_steps"]
                     key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name,
-                               n_action_steps=executed, step=step)
-                    if any(all(r.get(k) == v for k, v in key.items()) and r["episodes"] == args.episodes
-                           for r in load_records()):
+                               n_action_steps=executed, seed=seed, step=step)
+                    if any(all(r.get(k, 0 if k == "seed" else None) == v for k, v in key.items())
+                           and r["episodes"] == args.episodes for r in load_records()):
                         continue
                     rows = evaluate_checkpoint(ckpt, args.episodes, workers=args.workers, progress=False,
-                                               env_overrides=overrides, seed=EVAL_SEED, n_action_steps=executed)
+                                               env_overrides=overrides, seed=EVAL_SEED, n_action_steps=executed,
+                                               consensus_at_inference=method == "latenttom_sl")
                     wins = sum(bool(r["success"]) for r in rows)
                     add_record({**key, "success": wins / len(rows), "episodes": len(rows),
                                 "ci95": list(wilson_interval(wins, len(rows))),
                                 "train_cpu_s": cpu * step / recipe.steps})
-                    print(f"{args.task}/{variant} {method} {recipe_name} act {executed} step {step}: {wins}/{len(rows)}",
+                    print(f"{args.task}/{variant} {method} {recipe_name} seed {seed} act {executed} step {step}: "
+                          f"{wins}/{len(rows)}",
                           flush=True)
     plot(load_records(), args.task)
     write_table(load_records(), args.task)
 
 
+def _curve_key(r: dict) -> tuple:
+    return r["variant"], r["method"], r["recipe"], r["n_action_steps"], r.get("seed", 0)
+
+
 def _curves(records: list[dict], task: str) -> dict[tuple, list[dict]]:
-    """``(variant, method, recipe, n_action_steps) -> records by step`` for ``task``."""
+    """``(variant, method, recipe, n_action_steps, seed) -> records by step`` for ``task``."""
     curves: dict[tuple, list[dict]] = {}
     for r in records:
         if r["task"] == task:
-            curves.setdefault((r["variant"], r["method"], r["recipe"], r["n_action_steps"]), []).append(r)
+            curves.setdefault(_curve_key(r), []).append(r)
     return {k: sorted(v, key=lambda r: r["step"]) for k, v in sorted(curves.items())}
 
 
 def table(records: list[dict], task: str) -> str:
     """One row per curve: success (k/n, 95% interval) at each checkpoint, whether it has flattened
     (75% and 100% of the steps within ``FLAT``), and the training CPU minutes of the whole run."""
-    lines = ["| variant | method | recipe | actions per plan | success at each checkpoint (steps: k/n [95% interval]) "
-             "| flattened (75% vs 100%) | train CPU min |", "|---|---|---|---|---|---|---|"]
-    for (variant, method, recipe, executed), curve in _curves(records, task).items():
+    lines = ["| variant | method | recipe | actions per plan | seed | success at each checkpoint (steps: k/n [95% interval]) "
+             "| flattened (75% vs 100%) | train CPU min |", "|---|---|---|---|---|---|---|---|"]
+    for (variant, method, recipe, executed, seed), curve in _curves(records, task).items():
         cells = ", ".join(f"{r['step'] // 1000}k: {round(r['success'] * r['episodes'])}/{r['episodes']} "
                           f"[{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]" for r in curve)
         last = curve[-1]
         at_75 = [r for r in curve if r["step"] * 4 == last["step"] * 3]
         flat = "-" if not at_75 else ("yes" if abs(at_75[0]["success"] - last["success"]) <= FLAT else "**no**") + (
             f" ({100 * at_75[0]['success']:.0f}% vs {100 * last['success']:.0f}%)" if at_75 else "")
-        lines.append(f"| {variant} | {method} | {recipe} | {executed} | {cells} | {flat} | {last['train_cpu_s'] / 60:.1f} |")
+        lines.append(f"| {variant} | {method} | {recipe} | {executed} | {seed} | {cells} | {flat} | {last['train_cpu_s'] / 60:.1f} |")
     return "\n".join(lines)
 
 
@@ -195,7 +207,7 @@ def write_table(records: list[dict], task: str) -> None:
 
 def plot(records: list[dict], task: str) -> None:
     """Success (with 95% intervals) against steps: one panel per variant, a line per (method, recipe,
-    actions per plan)."""
+    actions per plan, seed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -207,12 +219,13 @@ def plot(records: list[dict], task: str) -> None:
         return
     fig, axes = plt.subplots(1, len(variants), figsize=(5.5 * len(variants), 4), squeeze=False)
     for ax, variant in zip(axes[0], variants):
-        lines = sorted({(r["method"], r["recipe"], r["n_action_steps"]) for r in mine if r["variant"] == variant})
-        for method, recipe, executed in lines:
-            pts = sorted((r["step"], r["success"], *r["ci95"]) for r in mine
-                         if (r["variant"], r["method"], r["recipe"], r["n_action_steps"]) == (variant, method, recipe, executed))
-            steps, rate, lo, hi = zip(*pts)
-            line, = ax.plot(steps, rate, marker="o", label=f"{method} / {recipe} / act {executed}")
+        for key, curve in _curves(mine, task).items():
+            if key[0] != variant:
+                continue
+            _, method, recipe, executed, seed = key
+            steps, rate, lo, hi = zip(*((r["step"], r["success"], *r["ci95"]) for r in curve))
+            label = f"{method} / {recipe} / act {executed}" + (f" / seed {seed}" if seed else "")
+            line, = ax.plot(steps, rate, marker="o", label=label)
             ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
         ax.set(title=f"{task} ({variant})", xlabel="training steps", ylabel="success", ylim=(0, 1))
         ax.grid(alpha=0.3)

@@ -241,6 +241,41 @@ def test_in_process_episodes_run_on_one_thread(toy_run, monkeypatch):
         torch.set_num_threads(before)
 
 
+def test_a_latenttom_run_evaluated_with_sl_equals_a_latenttom_sl_run(tmp_path, capsys):
+    """The two methods train identically (from one seed), so SL at inference on a latenttom run is the
+    latenttom_sl run."""
+    import json
+
+    from test_train import train_toy_run
+
+    from sheafpolicy.evaluate import evaluate_checkpoint
+    from sheafpolicy.train.build import load_policy, with_consensus_at_inference
+    from sheafpolicy.train.trainer import seed_everything
+
+    runs = {}
+    for method in ("latenttom", "latenttom_sl", "cdp"):
+        seed_everything(0)  # as `sheafpolicy train` does before building the policy
+        runs[method] = tmp_path / method
+        dataset = train_toy_run(runs[method], method).dataset
+    plain = runs["latenttom"]
+    rows = evaluate_checkpoint(plain, 2, consensus_at_inference=True, progress=False)
+    assert rows == evaluate_checkpoint(runs["latenttom_sl"], 2, progress=False)
+    obs = {a: {k: v[None] for k, v in dataset[0]["obs"][a].items()} for a in AGENTS}
+    actions = {}
+    for name, policy in (("trained_sl", load_policy(runs["latenttom_sl"])[0]), ("plain", load_policy(plain)[0]),
+                         ("sl_at_inference", with_consensus_at_inference(load_policy(plain)[0]))):
+        torch.manual_seed(0)
+        actions[name] = torch.cat(list(policy.predict_action(obs).values()), dim=-1)
+    assert torch.equal(actions["sl_at_inference"], actions["trained_sl"])
+    assert not torch.allclose(actions["sl_at_inference"], actions["plain"])  # the SL rounds change the actions
+    assert _eval("--ckpt", str(plain), "--sl") == 0
+    assert json.loads((plain / "eval" / "nominal_1ep_sl" / "summary.json").read_text())["consensus_at_inference"] is True
+    with pytest.raises(ValueError, match="needs a run trained as one of .*got 'cdp'"):
+        evaluate_checkpoint(runs["cdp"], 1, consensus_at_inference=True, progress=False)
+    assert _eval("--ckpt", str(runs["cdp"]), "--sl") == 2
+    assert "--sl needs a run trained as one of" in capsys.readouterr().err
+
+
 def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
     from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
     from sheafpolicy.evaluate.loading import load_run

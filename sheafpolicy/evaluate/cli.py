@@ -5,8 +5,8 @@
 Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summary.json`` and,
 with ``--video``, MP4s to ``RUN_DIR/eval/<settings>/`` (or ``--out``), and prints a summary
 table. The folder name holds every setting that changes the numbers: the faults (or
-``nominal``), the env options, the episode count, a non-default ``--seed``, ``--n-action-steps``
-and ``--no-ema`` (e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_act2_no-ema``; a ``--ckpt`` naming one
+``nominal``), the env options, the episode count, a non-default ``--seed``, ``--n-action-steps``,
+``--no-ema`` and ``--sl`` (a ``latenttom`` run evaluated as ``latenttom_sl``) (e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_act2_no-ema``; a ``--ckpt`` naming one
 checkpoint directory adds its name, e.g. ``nominal_20ep_step_00000500``); ``summary.json`` records them
 with the checkpoint and the weights (``ema`` or ``raw``) it evaluated. ``--out`` is checked
 before any episode runs: a file, an unwritable path or a folder holding an evaluation made with
@@ -29,6 +29,7 @@ from sheafpolicy.evaluate.evaluator import EVAL_SEED, LOCKSTEP, evaluate_checkpo
 from sheafpolicy.evaluate.faults import inactive_faults, parse_faults
 from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, summarize, write_csv
+from sheafpolicy.policy.config import TOM_METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, load_state
 from sheafpolicy.train.config import load_yaml
 from sheafpolicy.train.device import resolve_device
@@ -53,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--n-action-steps", type=int, default=None,
                         help="actions executed per plan (default: the run's policy.n_action_steps; training does "
                              "not depend on it, so re-planning more often needs no retraining)")
+    parser.add_argument("--sl", action="store_true",
+                        help="run a latenttom run as latenttom_sl: the same weights, plus sheaf-Laplacian consensus of "
+                             "the consensus embeddings at inference (the two methods train identically)")
     parser.add_argument("--device", default="auto",
                         help="where the policy runs: auto (CUDA when present, else CPU), cpu, cuda, cuda:K or mps; "
                              "the simulator runs on the CPU")
@@ -112,6 +116,8 @@ def default_output(args: argparse.Namespace) -> Path:
         parts.append(f"act{args.n_action_steps}")
     if args.no_ema:
         parts.append("no-ema")
+    if args.sl:
+        parts.append("sl")
     if (ckpt / "manifest.json").is_file():
         parts.append(ckpt.name)
         ckpt = ckpt.parent.parent
@@ -161,6 +167,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
         if not 1 <= args.n_action_steps <= horizon - n_obs + 1:
             raise ValueError(f"--n-action-steps must be in [1, {horizon - n_obs + 1}] (horizon {horizon} - n_obs_steps "
                              f"{n_obs} + 1), got {args.n_action_steps}")
+    if args.sl and policy_config.get("method") not in TOM_METHODS:
+        raise ValueError(f"--sl needs a run trained as one of {list(TOM_METHODS)}, got {policy_config.get('method')!r}")
     if env_options and "dataset_meta" in state:  # a bad option (a graph over other arms, ...) fails before any episode
         make_env_for(state["dataset_meta"], **env_options).close()
     max_steps = {**state.get("dataset_meta", {}).get("options", {}), **env_options}.get("max_steps")
@@ -169,7 +177,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
             warnings.warn(f"--faults: {problem}, so it never takes effect", stacklevel=2)
     return {"faults": args.faults or "none", "env_options": env_options, "episodes": args.episodes, "seed": args.seed,
             "weights": "raw" if args.no_ema else "ema", **checkpoint_identity(checkpoint),
-            **({} if args.n_action_steps is None else {"n_action_steps": args.n_action_steps})}
+            **({} if args.n_action_steps is None else {"n_action_steps": args.n_action_steps}),
+            **({"consensus_at_inference": True} if args.sl else {})}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
             env_overrides=env_options, lockstep=args.lockstep, device=args.device, n_action_steps=args.n_action_steps,
+            consensus_at_inference=args.sl,
         )
         summary = summarize(rows)
         write_csv(rows, out / "episodes.csv")

@@ -25,7 +25,7 @@ from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
 from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
 from sheafpolicy.policy.config import PolicyConfig
-from sheafpolicy.train.build import load_policy
+from sheafpolicy.train.build import load_policy, with_consensus_at_inference
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
 from sheafpolicy.train.device import resolve_device
 
@@ -103,6 +103,8 @@ class EvalJob:
     #: actions executed per plan (None: the run's ``policy.n_action_steps``); training never uses it,
     #: so any value with ``n_obs_steps - 1 + n_action_steps <= horizon`` fits a trained run
     n_action_steps: int | None = None
+    #: run a ``latenttom`` checkpoint as ``latenttom_sl`` (:func:`~sheafpolicy.train.build.with_consensus_at_inference`)
+    consensus_at_inference: bool = False
 
     @classmethod
     def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
@@ -115,7 +117,8 @@ class EvalJob:
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process, loaded on first use: (checkpoint, use_ema, device, n_action_steps) -> (policy, dataset meta), and
+#: per process, loaded on first use: (checkpoint, use_ema, device, n_action_steps, consensus_at_inference) ->
+#: (policy, dataset meta), and
 #: (task and options, env_overrides) -> envs, shared by the checkpoints of one task.
 _POLICIES: dict[tuple, tuple[Any, dict]] = {}
 _ENVS: dict[tuple, list[Any]] = {}
@@ -123,11 +126,13 @@ _ENVS: dict[tuple, list[Any]] = {}
 
 def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
     """The job's policy and at least ``n_envs`` envs of its task (made on demand, kept)."""
-    key = (job.checkpoint, job.use_ema, job.device, job.n_action_steps)
+    key = (job.checkpoint, job.use_ema, job.device, job.n_action_steps, job.consensus_at_inference)
     if key not in _POLICIES:
         policy, state = load_policy(job.checkpoint, use_ema=job.use_ema, device=job.device)
         if job.n_action_steps is not None:
             policy.cfg = dataclasses.replace(policy.cfg, n_action_steps=job.n_action_steps)
+        if job.consensus_at_inference:
+            with_consensus_at_inference(policy)
         _POLICIES[key] = (policy.eval(), state["dataset_meta"])
     policy, meta = _POLICIES[key]
     envs = _ENVS.setdefault((json.dumps([meta["task"], meta.get("options", {})], sort_keys=True), job.env_overrides), [])

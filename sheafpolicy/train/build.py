@@ -19,7 +19,7 @@ import torch
 
 from sheafpolicy.graph import AgentGraph, canonical_edges_spec, parse_graph, require_connected
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
-from sheafpolicy.policy.config import CONSENSUS_METHODS
+from sheafpolicy.policy.config import CONSENSUS_METHODS, TOM_METHODS
 from sheafpolicy.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, require_state
 from sheafpolicy.train.config import TrainConfig
 from sheafpolicy.train.device import resolve_device
@@ -28,6 +28,7 @@ __all__ = [
     "TASK_FIELDS",
     "build_policy",
     "check_consensus_step",
+    "with_consensus_at_inference",
     "load_policy",
     "missing_ema",
     "policy_config",
@@ -109,6 +110,20 @@ def check_consensus_step(policy: LatentToMPolicy) -> None:
             f"policy.sl_eta={cfg.sl_eta:g} is unstable on this agent graph: SL diffusion converges only for "
             f"0 < sl_eta < 2/lambda_max = {2.0 / lam:.4g} (lambda_max = {lam:.4g})"
         )
+
+
+def with_consensus_at_inference(policy: LatentToMPolicy) -> LatentToMPolicy:
+    r"""A trained ``latenttom`` policy run as ``latenttom_sl``, in place: the same weights, plus
+    ``sl_steps`` rounds of sheaf-Laplacian consensus :math:`h \leftarrow h - \eta L h` of the consensus
+    embeddings before sampling. The two methods train identically (SL acts only at inference), so one
+    training serves both. Other methods are refused: their weights were not trained with the ToM
+    and consensus losses that SL's embeddings rely on."""
+    if policy.cfg.method not in TOM_METHODS:
+        raise ValueError(f"consensus at inference (latenttom_sl) needs a run trained as one of {list(TOM_METHODS)}, "
+                         f"got {policy.cfg.method!r}")
+    policy.cfg = dataclasses.replace(policy.cfg, method="latenttom_sl")
+    check_consensus_step(policy)
+    return policy
 
 
 def build_policy(config: TrainConfig, meta: dict[str, Any]) -> LatentToMPolicy:
