@@ -18,7 +18,8 @@ back, planning steps only), the share of it the agents spend in SL rounds (sendi
 the consensus step itself), one SL round's time p50, bytes per control step, missed deadlines,
 and the overhead over the in-process call, per SL round and as a share of the step.
 
-With ``--ckpt RUN`` (a trained latenttom_sl run), success under link faults: ``eval --faults
+With ``--ckpt RUN`` (a trained latenttom_sl run, or a latenttom run, evaluated and exported with SL
+at inference: ``eval --sl``, ``export --sl``), success under link faults: ``eval --faults
 all=drop:P`` next to ``deploy --link`` with drop P on every edge, and with a 50 ms delay too,
 on the same seeds (Wilson 95% intervals). Writes ``benchmarks/results/deploy_latency.{json,md}``
 (``--only-faults``: ``deploy_faults.{json,md}``) with the machine's description.
@@ -28,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import sys
@@ -139,20 +139,16 @@ def latency_row(n: int, kind: str, episodes: int, max_steps: int, seed: int, wor
     }
 
 
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    if n == 0:
-        return (math.nan, math.nan)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (round(centre - half, 3), round(centre + half, 3))
-
-
 def fault_rows(ckpt: Path, episodes: int, drop: float, seed: int, work: Path) -> list[dict]:
+    """Success under link faults of a latenttom_sl run, or of a latenttom run evaluated and deployed
+    with SL at inference (``eval --sl``, ``export --sl``: the two methods train identically)."""
+    from sheafpolicy.envs.properties import wilson_interval
     from sheafpolicy.evaluate import evaluate_checkpoint
+    from sheafpolicy.train.checkpoint import latest_checkpoint, load_state
 
+    sl = load_state(latest_checkpoint(ckpt))["policy_config"]["method"] == "latenttom"
     export = work / "export_trained"
-    export_agents(ckpt, export)
+    export_agents(ckpt, export, consensus_at_inference=sl)
     spec = json.loads((export / "deployment.json").read_text())
     links = lambda fault: ";".join(f"{spec['agents'][u]}-{spec['agents'][v]}={fault}" for u, v in spec["edges"])  # noqa: E731
     rows = []
@@ -160,11 +156,12 @@ def fault_rows(ckpt: Path, episodes: int, drop: float, seed: int, work: Path) ->
     def add(name: str, results: list[dict]) -> None:
         wins = sum(bool(r.get("success")) for r in results)
         rows.append({"setting": name, "episodes": len(results), "success": round(wins / len(results), 3),
-                     "success_95": wilson(wins, len(results))})
+                     "success_95": [round(x, 3) for x in wilson_interval(wins, len(results))]})
         print(rows[-1], flush=True)
 
-    add("eval, no faults", evaluate_checkpoint(ckpt, episodes, seed=seed, progress=False))
-    add(f"eval --faults all=drop:{drop:g}", evaluate_checkpoint(ckpt, episodes, faults_spec=f"all=drop:{drop:g}", seed=seed, progress=False))
+    add("eval, no faults", evaluate_checkpoint(ckpt, episodes, seed=seed, progress=False, consensus_at_inference=sl))
+    add(f"eval --faults all=drop:{drop:g}", evaluate_checkpoint(ckpt, episodes, faults_spec=f"all=drop:{drop:g}", seed=seed,
+                                                            progress=False, consensus_at_inference=sl))
     add("deploy, no faults", run_deployment(export, episodes, seed=seed, progress=False).rows)
     add(f"deploy --link drop:{drop:g} on every edge", run_deployment(export, episodes, seed=seed, links=links(f"drop:{drop:g}"), progress=False).rows)
     add(f"deploy --link delay:50ms,drop:{drop:g} on every edge (round deadline 100 ms)",
@@ -187,7 +184,8 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--max-steps", type=int, default=48)
     parser.add_argument("--seed", type=int, default=100_000)
-    parser.add_argument("--ckpt", default=None, help="a trained latenttom_sl run: success under link faults")
+    parser.add_argument("--ckpt", default=None,
+                        help="a trained latenttom_sl run, or a latenttom run (run with SL): success under link faults")
     parser.add_argument("--fault-episodes", type=int, default=50)
     parser.add_argument("--drop", type=float, default=0.3)
     parser.add_argument("--only-faults", action="store_true")

@@ -246,6 +246,25 @@ def test_each_agent_folder_holds_its_own_networks_only(run3, tmp_path):
         load_agent(folders[1])
 
 
+def test_a_latenttom_run_exported_with_sl_is_the_latenttom_sl_export(export2, tmp_path):
+    """The two methods train identically (tiny_run seeds both), so --sl gives the latenttom_sl agents."""
+    from safetensors.torch import load_file
+
+    from sheafpolicy.cli import main
+    from sheafpolicy.deploy.artifacts import load_agent, read_deployment
+
+    run = tiny_run(tmp_path / "latenttom", "pusht2", {"max_steps": 12}, method="latenttom")
+    assert main(["export", "--ckpt", str(run), "--out", str(tmp_path / "plain")]) == 0
+    assert main(["export", "--ckpt", str(run), "--out", str(tmp_path / "sl"), "--sl"]) == 0
+    assert read_deployment(tmp_path / "sl")["method"] == "latenttom_sl" == read_deployment(export2)["method"]
+    assert read_deployment(tmp_path / "sl")["source"]["consensus_at_inference"] is True
+    for agent in AGENTS2:
+        assert load_agent(tmp_path / "plain" / agent)[1]["sl"]["rounds"] == 0
+        assert load_agent(tmp_path / "sl" / agent)[1]["sl"] == load_agent(export2 / agent)[1]["sl"]
+        ours, theirs = (load_file(d / agent / "weights.safetensors") for d in (tmp_path / "sl", export2))
+        assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+
+
 def test_export_and_agent_commands_refuse_bad_input_with_one_line(run2, export2, tmp_path, capsys):
     from sheafpolicy.cli import main
 

@@ -1,9 +1,10 @@
 """``sheafpolicy export``: a trained run -> one folder per agent (``sheafpolicy.deploy.artifacts``).
 
-    sheafpolicy export --ckpt runs/lt --out deploy/lt [--no-ema]
+    sheafpolicy export --ckpt runs/lt --out deploy/lt [--no-ema] [--sl]
 
 ``--ckpt`` is a run directory (its newest checkpoint) or a checkpoint directory; the EMA weights
-are exported unless ``--no-ema`` (as ``eval``). The export is written into a temporary sibling
+are exported unless ``--no-ema`` (as ``eval``). ``--sl`` exports a ``latenttom`` run as
+``latenttom_sl`` (its agents run the SL rounds; the two methods train identically, as ``eval --sl``). The export is written into a temporary sibling
 directory and moved into place at once, so ``--out`` holds a complete export or none; an
 existing ``--out`` is replaced only if it is an earlier export (``deployment.json``) or empty.
 """
@@ -32,9 +33,11 @@ def _check_out(out: Path) -> None:
         raise ValueError(f"--out {out} is not empty and holds no export ({DEPLOYMENT_JSON}); use another --out")
 
 
-def export_agents(checkpoint: str | Path, out: str | Path, use_ema: bool = True) -> list[Path]:
-    """Write the export of ``checkpoint`` to ``out``; returns the agent folders."""
-    from sheafpolicy.train.build import load_policy
+def export_agents(checkpoint: str | Path, out: str | Path, use_ema: bool = True,
+                  consensus_at_inference: bool = False) -> list[Path]:
+    """Write the export of ``checkpoint`` to ``out``; returns the agent folders. ``consensus_at_inference``:
+    a ``latenttom`` run exported as ``latenttom_sl`` (:func:`~sheafpolicy.train.build.with_consensus_at_inference`)."""
+    from sheafpolicy.train.build import load_policy, with_consensus_at_inference
     from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, current_umask, latest_checkpoint, require_state
 
     out = Path(out)
@@ -42,10 +45,13 @@ def export_agents(checkpoint: str | Path, out: str | Path, use_ema: bool = True)
     directory = latest_checkpoint(checkpoint)
     policy, state = load_policy(directory, use_ema=use_ema)
     require_state(directory, state, "dataset_meta")
+    if consensus_at_inference:
+        with_consensus_at_inference(policy)
     cfg, meta = policy.cfg, state["dataset_meta"]
     if cfg.method == "cdp":
         raise ValueError("method 'cdp' is one centralized network: there is no per-agent policy to deploy")
-    source: dict[str, Any] = {**checkpoint_identity(directory), "weights": "ema" if use_ema else "raw"}
+    source: dict[str, Any] = {**checkpoint_identity(directory), "weights": "ema" if use_ema else "raw",
+                              **({"consensus_at_inference": True} if consensus_at_inference else {})}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
@@ -74,9 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ckpt", required=True, help="a run directory (its newest checkpoint) or a checkpoint directory")
     parser.add_argument("--out", required=True, help="the export directory (one folder per agent)")
     parser.add_argument("--no-ema", action="store_true", help="export the raw weights instead of the EMA")
+    parser.add_argument("--sl", action="store_true", help="export a latenttom run as latenttom_sl (with SL rounds)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        folders = export_agents(args.ckpt, args.out, use_ema=not args.no_ema)
+        folders = export_agents(args.ckpt, args.out, use_ema=not args.no_ema, consensus_at_inference=args.sl)
     except USER_ERRORS as exc:
         return report("export", exc)
     for folder in folders:
