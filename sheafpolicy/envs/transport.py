@@ -55,7 +55,11 @@ class TransportEnv(MultiArmEnv):
         self.scale = max(1.0, n_arms / ARMS_AT_UNIT_SCALE)
         self.MAX_STEP = MultiArmEnv.MAX_STEP * np.array([self.scale] * 3 + [1.0])
         self.WINDUP = MultiArmEnv.WINDUP * self.scale
-        self.COMMAND_LOW = MultiArmEnv.COMMAND_LOW * np.array([self.scale] * 2 + [1.0, 1.0])  # the table stays at z = 0
+        # the table stays at z = 0; the command's floor is the plate resting on it (the tip is at the
+        # plate's centre). The arms' 2 cm floor held a resting command 1.2 cm up, above the 1 cm that
+        # counts as placed, so a set-down succeeded only by overshooting its command.
+        self.COMMAND_LOW = MultiArmEnv.COMMAND_LOW * np.array([self.scale] * 2 + [1.0, 1.0])
+        self.COMMAND_LOW[2] = PLATE_HALF_THICK
         self.COMMAND_HIGH = MultiArmEnv.COMMAND_HIGH * np.array([self.scale] * 3 + [1.0])
         self.plate_radius, self.zone_radius = PLATE_RADIUS * self.scale, ZONE_RADIUS * self.scale
         self.pos_tol, self.carry_z, self.detour_y = POS_TOL * self.scale, CARRY_Z * self.scale, DETOUR_Y * self.scale
