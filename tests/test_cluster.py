@@ -124,6 +124,19 @@ def test_ray_tasks_declare_their_cpus_and_gpus(monkeypatch, gpus):
     assert options == 2 * [train, (evaluate, 2, share, cluster.RETRIES), (evaluate, 1, share, cluster.RETRIES)]
 
 
+def test_jobs_that_share_a_run_share_its_one_training_task(monkeypatch):
+    fake = FakeRay(0)
+    monkeypatch.setattr(cluster, "_import_ray", lambda: fake)
+    config, evaluations = {"device": "cpu", "torch_threads": 1}, (Evaluation("nominal", 4, workers=1),)
+    jobs = [RunJob("latenttom", 0, "runs/latenttom/seed_0", config, evaluations),
+            RunJob("latenttom_sl", 0, "runs/latenttom/seed_0", config, evaluations,
+                   eval_dir="runs/latenttom_sl/seed_0/eval", consensus_at_inference=True)]
+    done = cluster.run_on_ray(jobs, address="auto")
+    assert [name for name, _ in fake.tasks] == ["run_training", "_evaluate_after_training", "_evaluate_after_training"]
+    assert set(done) == {("latenttom", 0), ("latenttom_sl", 0)}
+    assert all(set(entry["eval"]) == {"nominal"} for entry in done.values())
+
+
 @pytest.mark.parametrize(("address", "init"), [(None, {"num_cpus": os.cpu_count()}), ("auto", {"address": "auto"}),
                                                ("10.0.0.1:6379", {"address": "10.0.0.1:6379"})])
 def test_ray_starts_locally_with_the_machines_cores_or_joins_the_address(monkeypatch, address, init):

@@ -56,6 +56,34 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
     assert "--config sets steps, which reproduce sets itself: use --steps" in capsys.readouterr().err
 
 
+def test_latenttom_sl_is_the_latenttom_run_evaluated_with_sl_and_an_own_run_is_kept(tmp_path):
+    """One training serves latenttom and latenttom_sl; a latenttom_sl run trained on its own (before) stays in use."""
+    from sheafpolicy.evaluate.jobs import training_method
+    from sheafpolicy.train.checkpoint import checkpoint_identity, latest_checkpoint
+
+    out = tmp_path / "rep"
+    argv = ["--task", "pusht2", "--out", str(out), "--methods", "latenttom", "latenttom_sl", "--seeds", "1",
+            "--episodes", "2", "--collect-episodes", "2", "--steps", "2", "--workers", "1", "--env-option", "max_steps=4",
+            "batch_size=4", "policy.down_dims=8,16", "policy.num_inference_steps=2", "progress=false"]
+    assert reproduce_main(argv) == 0
+    assert not (out / "latenttom_sl" / "seed_0" / "checkpoints").exists()
+    identity = checkpoint_identity(latest_checkpoint(out / "latenttom" / "seed_0"))
+    summaries = {m: json.loads((out / m / "seed_0" / "eval" / "nominal" / "summary.json").read_text())
+                 for m in ("latenttom", "latenttom_sl")}
+    for method, summary in summaries.items():
+        assert summary["manifest_sha256"] == identity["manifest_sha256"], method
+    assert summaries["latenttom_sl"]["consensus_at_inference"] is True and "consensus_at_inference" not in summaries["latenttom"]
+    results = json.loads((out / "results.json").read_text())["results"]
+    assert results["latenttom_sl"]["0"]["train_seconds"] == results["latenttom"]["0"]["train_seconds"]
+    assert (out / "videos" / "latenttom_sl" / "episode_000.mp4").is_file()
+
+    # an output directory from before, where latenttom_sl trained its own run: that run stays in use
+    own = out / "latenttom_sl" / "seed_0"
+    assert training_method("latenttom_sl", own) == "latenttom" and training_method("nddp", own) == "nddp"
+    (own / "config.json").write_text("{}")
+    assert training_method("latenttom_sl", own) == "latenttom_sl"
+
+
 def test_reproduce_extends_a_partial_dataset_and_refuses_a_larger_one(tmp_path):
     from argparse import Namespace
 
@@ -124,8 +152,8 @@ def test_sweep_baseline_uses_the_sweeps_start_states(tmp_path):
 
     rows = [{"episode": k, "seed": 100000 + k, "success": ok} for k, ok in enumerate([True, False, True, True])]
     write_csv(list(reversed(rows)), tmp_path / "eval" / "nominal" / "episodes.csv")
-    assert _success_on_first(tmp_path, "nominal", 2) == 0.5  # episodes 0 and 1, whatever the row order
-    assert _success_on_first(tmp_path, "nominal", 4) == 0.75
+    assert _success_on_first(tmp_path / "eval", "nominal", 2) == 0.5  # episodes 0 and 1, whatever the row order
+    assert _success_on_first(tmp_path / "eval", "nominal", 4) == 0.75
 
 
 def test_a_recipes_eval_env_is_what_its_policies_are_evaluated_on(tmp_path):

@@ -46,7 +46,12 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
         assert r["episodes"] == 1 and 0 <= r["success_ci95"][0] <= r["success"] <= r["success_ci95"][1] <= 1
         assert r["latency_p50_ms"] > 0 and r["latency_p99_ms"] >= r["latency_p50_ms"] and r["peak_memory_mb"] > 0
         assert r["train_seconds"] > 0
-    run = out / "n3" / "latenttom_sl" / "complete_identity" / "seed_0"
+    # latenttom_sl is the latenttom run of its cell, measured and evaluated with SL (its messages above)
+    own = out / "n3" / "latenttom_sl" / "complete_identity" / "seed_0"
+    assert (own / "inference.json").is_file() and not (own / "checkpoints").exists()
+    assert json.loads((own / "eval" / "nominal" / "summary.json").read_text())["consensus_at_inference"] is True
+    run = out / "n3" / "latenttom" / "complete_identity" / "seed_0"
+    assert json.loads((run / "config.json").read_text())["method"] == "latenttom"
     assert json.loads((run / "config.json").read_text())["graph"] == "complete"
     assert json.loads((run / "config.json").read_text())["policy"]["restriction_maps"] == "identity"
     assert "small budget" in (out / "results.md").read_text()

@@ -5,7 +5,8 @@
 
 Each (method, seed) training is one task (:func:`~sheafpolicy.evaluate.jobs.run_training`); each
 evaluation of it is one task (:func:`~sheafpolicy.evaluate.jobs.run_evaluation`) that Ray starts once
-the training has finished. Resources: a training asks for ``torch_threads`` CPUs, plus one GPU when
+the training has finished; jobs that share a run directory (``latenttom_sl`` on the
+``latenttom`` run) share its one training task. Resources: a training asks for ``torch_threads`` CPUs, plus one GPU when
 the runs compute on a GPU (``--device cuda``, or ``auto`` on a cluster that has GPUs; Ray's
 ``CUDA_VISIBLE_DEVICES`` makes it the task's ``cuda:0``); an evaluation asks for its ``workers``
 CPUs (the simulator runs on CPUs) and, on a GPU, a quarter of one. The tasks are the local
@@ -74,36 +75,40 @@ def run_on_ray(jobs: list[RunJob], address: str | None = None) -> dict[tuple[str
     try:
         gpus = _gpus_per_training(ray, jobs[0].config["device"]) if jobs else 0
         train_task, evaluate_task = ray.remote(run_training), ray.remote(_evaluate_after_training)
-        tasks: dict[Any, tuple[Any, str | None]] = {}
+        tasks: dict[Any, list[tuple[RunJob, str | None]]] = {}  # a training shared by jobs serves each of them
+        trainings: dict[str, Any] = {}  # run directory -> its training task: one per run, however many jobs share it
         for job in jobs:
-            trained = train_task.options(
-                num_cpus=job.config["torch_threads"], num_gpus=gpus, max_retries=RETRIES, name=f"train {job.method} seed {job.seed}"
-            ).remote(job)
-            tasks[trained] = (job, None)
+            trained = trainings.get(job.run_dir)
+            if trained is None:
+                trained = trainings[job.run_dir] = train_task.options(
+                    num_cpus=job.config["torch_threads"], num_gpus=gpus, max_retries=RETRIES,
+                    name=f"train {job.method} seed {job.seed}",
+                ).remote(job)
+            tasks.setdefault(trained, []).append((job, None))
             for evaluation in job.evaluations:
                 evaluated = evaluate_task.options(
                     num_cpus=evaluation.workers, num_gpus=EVALUATION_GPU_SHARE if gpus else 0, max_retries=RETRIES,
                     name=f"evaluate {job.method} seed {job.seed} {evaluation.name}",
                 ).remote(trained, job, evaluation)
-                tasks[evaluated] = (job, evaluation.name)
+                tasks[evaluated] = [(job, evaluation.name)]
         done = {(job.method, job.seed): {"train_seconds": None, "eval": {e.name: None for e in job.evaluations}}
                 for job in jobs}
         with tqdm(total=len(tasks), desc="ray tasks", unit="task") as bar:
             waiting = list(tasks)
             while waiting:
                 (ready,), waiting = ray.wait(waiting, num_returns=1)
-                job, name = tasks[ready]
                 try:
                     value = ray.get(ready)
                 except ray.exceptions.RayTaskError as exc:  # the task's own exception, as the local backend raises it
                     raise (exc.cause if isinstance(exc.cause, BaseException) else exc) from None
-                entry = done[job.method, job.seed]
-                if name is None:
-                    entry["train_seconds"] = value
-                    bar.write(f"== {job.method} seed {job.seed}: trained -> {job.run_dir}")
-                else:
-                    entry["eval"][name] = value
-                    bar.write(f"   {job.method} seed {job.seed}: evaluated {name}")
+                for job, name in tasks[ready]:
+                    entry = done[job.method, job.seed]
+                    if name is None:
+                        entry["train_seconds"] = value
+                        bar.write(f"== {job.method} seed {job.seed}: trained -> {job.run_dir}")
+                    else:
+                        entry["eval"][name] = value
+                        bar.write(f"   {job.method} seed {job.seed}: evaluated {name}")
                 bar.update(1)
         return done
     finally:

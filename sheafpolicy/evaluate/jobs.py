@@ -9,7 +9,9 @@ A backend runs these two functions on every job and returns ``done``: :func:`run
 job after the other in this process, :func:`sheafpolicy.evaluate.cluster.run_on_ray` as Ray
 tasks. Everything a job makes lives in its run directory (the train CLI's layout, plus
 ``eval/<name>/episodes.csv`` and ``summary.json`` per evaluation, and ``train_seconds.json``),
-so whichever backend wrote a directory, either resumes it. Each result is keyed by what made
+so whichever backend wrote a directory, either resumes it. Two jobs may share a run directory
+(``latenttom_sl`` evaluates the ``latenttom`` run of its seed with ``consensus_at_inference``):
+each keeps its evaluations in its own ``eval_dir``, and a backend trains the run once. Each result is keyed by what made
 it: a run directory by its full config (``config.json``; a different one is refused), an
 evaluation by its episodes, faults, env options, seed, weights and the checkpoint it evaluated
 (a different one is refused; a ``summary.json`` that names no checkpoint is evaluated again).
@@ -28,7 +30,16 @@ from sheafpolicy.evaluate.report import summarize, write_csv
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint, list_checkpoints
 from sheafpolicy.train.config import TrainConfig
 
-__all__ = ["Evaluation", "RunJob", "run_evaluation", "run_locally", "run_training"]
+__all__ = ["Evaluation", "RunJob", "run_evaluation", "run_locally", "run_training", "training_method"]
+
+
+def training_method(method: str, own_run_dir: Path) -> str:
+    """The method whose run a job of ``method`` evaluates: for ``latenttom_sl`` the ``latenttom`` run of
+    the same config (the two train identically, so one training serves both), unless ``own_run_dir``
+    holds a run trained as ``latenttom_sl`` (written before 2026-12-17), which it keeps."""
+    if method == "latenttom_sl" and not (own_run_dir / "config.json").is_file():
+        return "latenttom"
+    return method
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +64,14 @@ class RunJob:
     run_dir: str
     config: dict[str, Any]  # TrainConfig.to_dict()
     evaluations: tuple[Evaluation, ...]
+    #: where the evaluations are cached (None: ``RUN_DIR/eval``); jobs that share a run keep their own
+    eval_dir: str | None = None
+    #: evaluate a ``latenttom`` run as ``latenttom_sl`` (:func:`~sheafpolicy.train.build.with_consensus_at_inference`)
+    consensus_at_inference: bool = False
+
+    @property
+    def evaluations_dir(self) -> Path:
+        return Path(self.eval_dir) if self.eval_dir is not None else Path(self.run_dir) / "eval"
 
 
 def run_training(job: RunJob) -> float | None:
@@ -86,11 +105,11 @@ def run_training(job: RunJob) -> float | None:
 
 def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
     """Evaluate the job's newest checkpoint (or return the cached summary made with the same settings)."""
-    run_dir = Path(job.run_dir)
-    out = run_dir / "eval" / evaluation.name
+    run_dir, out = Path(job.run_dir), job.evaluations_dir / evaluation.name
     env = dict(evaluation.env_overrides)
     settings = {"episodes": evaluation.episodes, "faults": evaluation.faults or "none", "env": env, "seed": EVAL_SEED,
-                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir))}
+                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir)),
+                **({"consensus_at_inference": True} if job.consensus_at_inference else {})}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
         if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone
@@ -102,7 +121,8 @@ def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
                                  "remove it or pass the settings it was made with")
             return summary
     rows = evaluate_checkpoint(run_dir, evaluation.episodes, faults_spec=evaluation.faults, workers=evaluation.workers,
-                               env_overrides=env, device=job.config["device"])
+                               env_overrides=env, device=job.config["device"],
+                               consensus_at_inference=job.consensus_at_inference)
     summary = {**settings, **summarize(rows)}
     write_csv(rows, out / "episodes.csv")
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

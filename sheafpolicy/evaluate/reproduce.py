@@ -14,7 +14,9 @@ the override ``graph=...`` (``complete | ring | chain | star | grid:RxC`` or an 
 another over the same arms, which each run's ``config.json`` records. Layout of ``--out``::
 
     dataset.zarr                     the expert data (collected once)
-    <method>/seed_<k>/               a run directory (train CLI layout)
+    <method>/seed_<k>/               a run directory (train CLI layout); none for latenttom_sl, which is
+                                     the latenttom run of its seed evaluated with SL at inference (the
+                                     two train identically: one training serves both)
     <method>/seed_<k>/eval/<name>/   episodes.csv + summary.json per evaluation
     results.json, results.md         the table (mean +- std over seeds, success with its 95% Wilson
                                      interval over every seed's episodes) and the commands
@@ -59,11 +61,12 @@ from sheafpolicy.envs.pusht2 import ASYMMETRIC_FRICTION
 from sheafpolicy.evaluate.cli import parse_env_options
 from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, evaluate_checkpoint
-from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_locally
+from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_locally, training_method
 from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std
 from sheafpolicy.policy.config import MESSAGE_METHODS, METHODS
+from sheafpolicy.train.build import with_consensus_at_inference
 from sheafpolicy.train.checkpoint import atomic_write_text
 from sheafpolicy.train.config import load_config, parse_overrides, read_config_file
 from sheafpolicy.train.device import check_device_name, resolve_device
@@ -96,8 +99,9 @@ def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env
     jobs = []
     for method in args.methods:
         for seed in range(args.seeds):
+            trained_as = training_method(method, out / method / f"seed_{seed}")
             overrides = [f"steps={args.steps}", f"seed={seed}", f"device={args.device}", *args.overrides]
-            base = {**get_recipe(args.recipe).train, "task": args.task, "method": method, "data": str(data)}
+            base = {**get_recipe(args.recipe).train, "task": args.task, "method": trained_as, "data": str(data)}
             config = load_config(args.config, overrides, base=base)
             evaluations = [Evaluation(name, args.episodes, args.workers, env_overrides=tuple(sorted(extra.items())))
                            for name, extra in conditions.items()]
@@ -107,7 +111,9 @@ def _plan(args: argparse.Namespace, out: Path, data: Path, conditions: dict, env
                                tuple(sorted(env_options.items())))
                     for sweep, (_, points) in sweeps_for(method).items() for severity, spec in points
                 ]
-            jobs.append(RunJob(method, seed, str(out / method / f"seed_{seed}"), config.to_dict(), tuple(evaluations)))
+            jobs.append(RunJob(method, seed, str(out / trained_as / f"seed_{seed}"), config.to_dict(), tuple(evaluations),
+                               eval_dir=str(out / method / f"seed_{seed}" / "eval"),
+                               consensus_at_inference=trained_as != method))
     return jobs
 
 
@@ -152,13 +158,13 @@ def _refuse_fixed_keys(args: argparse.Namespace) -> None:
                 raise ValueError(f"{where} sets {key}, which reproduce sets itself: use {flag}")
 
 
-def _success_on_first(run_dir: Path, name: str, episodes: int) -> float:
+def _success_on_first(eval_dir: Path, name: str, episodes: int) -> float:
     """Success rate over the first ``episodes`` episodes of evaluation ``name``.
 
     Episode ``k`` starts from seed ``EVAL_SEED + k`` in every evaluation, so this is the
     fault-free rate on the start states a fault sweep's points use.
     """
-    with open(run_dir / "eval" / name / "episodes.csv", newline="") as f:
+    with open(eval_dir / name / "episodes.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if int(r["episode"]) < episodes]
     return sum(r["success"] == "True" for r in rows) / len(rows)
 
@@ -214,18 +220,20 @@ def reproduce(args: argparse.Namespace) -> dict[str, Any]:
     results: dict[str, dict[int, dict[str, Any]]] = {}
     for job in jobs:
         results.setdefault(job.method, {})[job.seed] = done[job.method, job.seed]
-    figures = _write_figures(out, args, results, conditions, env_options)
-    _write_results(out, args, results, conditions, figures)
+    runs = {(job.method, job.seed): job for job in jobs}
+    figures = _write_figures(out, args, results, runs, conditions, env_options)
+    _write_results(out, args, results, runs, conditions, figures)
     return results
 
 
-def _write_figures(out: Path, args: argparse.Namespace, results: dict, conditions: dict, env_options: dict) -> list[Path]:
+def _write_figures(out: Path, args: argparse.Namespace, results: dict, runs: dict[tuple[str, int], RunJob],
+                   conditions: dict, env_options: dict) -> list[Path]:
     """Training curves, success per condition, seed 0's consensus embeddings and one rollout video.
 
     The episodes behind the last two run here, on ``--device`` (with Ray, where this process's ``auto`` is)."""
     device = args.device if args.backend == "local" else "auto"
     figures = [
-        plot_training_curves({m: [out / m / f"seed_{k}" / "metrics.csv" for k in seeds] for m, seeds in results.items()},
+        plot_training_curves({m: [Path(runs[m, k].run_dir) / "metrics.csv" for k in seeds] for m, seeds in results.items()},
                              out / "training_curves.png", title=f"{args.task}: training"),
         plot_success_by_method({c: {m: [s["eval"][c]["success_mean"] for s in seeds.values()] for m, seeds in results.items()}
                                 for c in conditions}, out / "success.png", title=f"{args.task}: {args.seeds} seeds x {args.episodes} episodes"),
@@ -233,19 +241,22 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, condition
     for method in results:
         if method == "cdp":  # one centralized embedding: nothing to compare across agents
             continue
-        policy, env, _ = load_run(out / method / "seed_0", env_overrides=env_options, device=device)
+        policy, env, _ = load_run(runs[method, 0].run_dir, env_overrides=env_options, device=device)
+        if runs[method, 0].consensus_at_inference:
+            with_consensus_at_inference(policy)
         figures.append(plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
                                           out / f"consensus_pca_{method}.png", title=f"{args.task} {method}"))
         env.close()
     method = "latenttom_sl" if "latenttom_sl" in results else next(iter(results))
     video = out / "videos" / method / "episode_000.mp4"
     if not video.is_file():
-        evaluate_checkpoint(out / method / "seed_0", 1, video_dir=video.parent, progress=False, env_overrides=env_options,
-                            device=device)
+        evaluate_checkpoint(runs[method, 0].run_dir, 1, video_dir=video.parent, progress=False, env_overrides=env_options,
+                            device=device, consensus_at_inference=runs[method, 0].consensus_at_inference)
     return figures + [video, plot_frame_strip(video, video.with_suffix(".png"))]
 
 
-def _write_results(out: Path, args: argparse.Namespace, results: dict, conditions: dict, figures: list[Path]) -> None:
+def _write_results(out: Path, args: argparse.Namespace, results: dict, runs: dict[tuple[str, int], RunJob],
+                   conditions: dict, figures: list[Path]) -> None:
     command = "sheafpolicy reproduce " + " ".join(args.argv)
     scene = ", ".join(f"{k}={v}" for k, v in _task_options(args).items() if k != "obs_mode")
     lines = [f"# {args.task}: {args.seeds} seeds x {args.episodes} episodes, {args.steps} training steps, "
@@ -262,7 +273,8 @@ def _write_results(out: Path, args: argparse.Namespace, results: dict, condition
             for method, seeds in results.items():
                 if method not in ROBUSTNESS_METHODS or sweep not in sweeps_for(method):
                     continue
-                nominal = [_success_on_first(out / method / f"seed_{k}", "nominal", args.robustness_episodes) for k in seeds]
+                nominal = [_success_on_first(runs[method, k].evaluations_dir, "nominal", args.robustness_episodes)
+                           for k in seeds]
                 curve = [(0.0, sum(nominal) / len(nominal))]
                 for severity, _ in points:
                     vals = [s["eval"][f"{sweep}_{severity}"]["success_mean"] for s in seeds.values()]

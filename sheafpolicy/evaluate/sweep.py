@@ -24,7 +24,8 @@ The budget is ``--steps`` with the ``small`` preset unless ``--config`` gives a 
 output says which. Layout of ``--out``::
 
     data/n<N>.zarr                                   the expert data per N
-    n<N>/<method>/<graph>_<maps>/seed_<k>/           a run directory (nddp, cdp: n<N>/<method>/seed_<k>/)
+    n<N>/<method>/<graph>_<maps>/seed_<k>/           a run directory (nddp, cdp: n<N>/<method>/seed_<k>/); latenttom_sl
+                                                     has none: it is latenttom's run of its cell, measured with SL
     .../seed_<k>/eval/nominal/summary.json           its evaluation;  .../seed_<k>/inference.json its measurement
     results.json, results.md                         one row per cell, and the command
     success.png, latency.png, training.png, messages.png   against N, one line per method, graph and maps
@@ -48,7 +49,7 @@ from sheafpolicy.envs.properties import wilson_interval
 from sheafpolicy.evaluate.evaluator import EVAL_SEED
 from sheafpolicy.evaluate.plots import save_figure
 from sheafpolicy.evaluate.report import format_table
-from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_evaluation, run_training
+from sheafpolicy.evaluate.jobs import Evaluation, RunJob, run_evaluation, run_training, training_method
 from sheafpolicy.evaluate.reproduce import prepare_dataset
 from sheafpolicy.graph import GRAPH_NAMES
 from sheafpolicy.policy.config import MAP_KINDS, METHODS
@@ -105,16 +106,20 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def measure_inference(run_dir: str, calls: int) -> dict[str, Any]:
+def measure_inference(run_dir: str, calls: int, consensus_at_inference: bool = False) -> dict[str, Any]:
     """Latency of ``calls`` batch-1 ``predict_action`` calls on the env's first observation (after two
-    warm-up calls), the messages one call exchanges, and this process's peak memory."""
+    warm-up calls), the messages one call exchanges, and this process's peak memory.
+    ``consensus_at_inference``: a ``latenttom`` run measured as ``latenttom_sl``."""
     import torch
 
     from sheafpolicy.evaluate.loading import load_run
     from sheafpolicy.policy import observation_batch
+    from sheafpolicy.train.build import with_consensus_at_inference
 
     torch.set_num_threads(1)
     policy, env, _ = load_run(run_dir)
+    if consensus_at_inference:
+        with_consensus_at_inference(policy)
     obs, _ = env.reset(seed=EVAL_SEED)
     cfg = policy.cfg
     batch = observation_batch([obs], cfg.n_obs_steps)
@@ -146,16 +151,18 @@ def measure_inference(run_dir: str, calls: int) -> dict[str, Any]:
             "device": str(policy.device)}
 
 
-def _measured(run_dir: Path, calls: int) -> dict[str, Any]:
-    """The run's inference measurement (cached in ``inference.json``, keyed by its checkpoint and ``calls``)."""
-    path = run_dir / "inference.json"
-    key = {"calls": calls, **checkpoint_identity(latest_checkpoint(run_dir))}
+def _measured(job: RunJob, calls: int) -> dict[str, Any]:
+    """The job's inference measurement (cached in ``inference.json`` beside its evaluations, keyed by its
+    checkpoint and ``calls``)."""
+    path = job.evaluations_dir.parent / "inference.json"
+    key = {"calls": calls, **checkpoint_identity(latest_checkpoint(job.run_dir)),
+           **({"consensus_at_inference": True} if job.consensus_at_inference else {})}
     if path.is_file():
         cached = json.loads(path.read_text())
         if all(cached.get(k) == v for k, v in key.items()):
             return cached
     with multiprocessing.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak memory is this run's
-        result = {**key, **pool.apply(measure_inference, (str(run_dir), calls))}
+        result = {**key, **pool.apply(measure_inference, (job.run_dir, calls, job.consensus_at_inference))}
     atomic_write_text(path, json.dumps(result, indent=1) + "\n")
     return result
 
@@ -197,20 +204,23 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
             _, method, graph, maps = cell
             per_seed = []
             for seed in range(args.seeds):
-                run_dir = _run_dir(out, cell, seed)
+                own_dir = _run_dir(out, cell, seed)
+                trained_as = training_method(method, own_dir)
+                run_dir = _run_dir(out, (n, trained_as, graph, maps), seed)
                 overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
                 if graph != "-":
                     overrides += [f"graph={graph}", f"policy.restriction_maps={maps}"]
-                base = {**get_recipe(args.recipe).train, "task": args.task, "method": method, "data": str(data)}
+                base = {**get_recipe(args.recipe).train, "task": args.task, "method": trained_as, "data": str(data)}
                 config = load_config(args.config, overrides, base=base)
                 print(f"== N={n} {method} {graph} {maps} seed {seed}: train ({config.steps} steps) -> {run_dir}")
                 job = RunJob(method, seed, str(run_dir), config.to_dict(), (Evaluation(
-                    "nominal", args.episodes, args.workers, env_overrides=tuple(sorted(get_recipe(args.recipe).eval_env.items()))),))
+                    "nominal", args.episodes, args.workers, env_overrides=tuple(sorted(get_recipe(args.recipe).eval_env.items()))),),
+                    eval_dir=str(own_dir / "eval"), consensus_at_inference=trained_as != method)
                 seconds = run_training(job)
                 summary = run_evaluation(job, job.evaluations[0])
                 per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],
                                  "samples_per_s": _samples_per_s(run_dir), "train_seconds": seconds,
-                                 **_measured(run_dir, args.latency_calls)})
+                                 **_measured(job, args.latency_calls)})
             rows.append(_cell_row(cell, per_seed))
             _write_results(out, args, rows)  # after every cell: an interrupted sweep keeps what finished
     _write_figures(out, args, rows)
