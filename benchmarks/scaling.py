@@ -2,12 +2,14 @@
 
     .venv/bin/python benchmarks/scaling.py [--agents 2 4 8 16 32 64] [--graphs chain ring complete star]
         [--obs lowdim|image] [--methods latenttom latenttom_sl] [--repeats 3] [--case-timeout 120]
+        [--recipe mlp_h16_abs_long_to_end]
 
 LatentToM and LatentToM+SL with batched agents (one vmapped call for the N members), the default
-small network, DDIM 10; a training step at batch 8 (low-dim) or 2 (96x96 images) and a
+small network (U-Net heads, horizon 16) or with ``--recipe`` a training recipe's network (its
+``policy`` section: the protocol's is a residual-MLP head), DDIM 10; a training step at batch 8 (low-dim) or 2 (96x96 images) and a
 ``predict_action`` at batch 1, best of ``--repeats`` after a warm-up. Each case runs in a fresh
 process under ``--case-timeout`` seconds, so its peak RSS is the case's and a case that runs too
-long is recorded as such and the rest go on. ``benchmarks/results/scaling_<obs>.json`` is rewritten
+long is recorded as such and the rest go on. ``benchmarks/results/scaling_<obs>[_<recipe>].json`` is rewritten
 after every case (a kill keeps what finished; a rerun with the same settings skips them) and
 ``scaling_<obs>.png`` plots the latency against N on log-log axes.
 
@@ -32,8 +34,9 @@ from pathlib import Path
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def run_case(method: str, n: int, graph: str, obs: str, repeats: int) -> dict:
-    """One case, in its own process: parameters, edges, training step, inference latency, peak RSS."""
+def run_case(method: str, n: int, graph: str, obs: str, repeats: int, network: dict) -> dict:
+    """One case, in its own process: parameters, edges, training step, inference latency, peak RSS.
+    ``network``: PolicyConfig fields over the small network's (a recipe's ``policy`` section)."""
     import torch
 
     from sheafpolicy.evaluate.sweep import peak_rss_mb
@@ -47,7 +50,8 @@ def run_case(method: str, n: int, graph: str, obs: str, repeats: int) -> dict:
                   {"ego/eef": (7,), "ego/wrist_rgb": (96, 96, 3), "con/camera_rgb": (96, 96, 3)}) for a in agents}
     edges = parse_graph(graph, n)[0].edges.T.tolist()
     cfg = PolicyConfig(method=method, agents=agents, edges=edges, obs_shapes=shapes, action_dims={a: 2 for a in agents},
-                       horizon=16, n_obs_steps=2, n_action_steps=8, batched_agents=True, num_inference_steps=10)
+                       **{"horizon": 16, "n_obs_steps": 2, "n_action_steps": 8, **network},
+                       batched_agents=True, num_inference_steps=10)
     policy = LatentToMPolicy(cfg)
 
     def batch(b: int) -> dict:
@@ -112,7 +116,7 @@ def _plot(payload: dict, path: Path) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("agents N")
     ax.set_ylabel("predict_action, batch 1 (ms)")
-    ax.set_title(f"inference latency against N ({payload['obs']})")
+    ax.set_title(f"inference latency against N ({payload['obs']}, {payload['settings'].get('recipe', 'small network')})")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -127,9 +131,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--obs", default="lowdim", choices=("lowdim", "image"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--case-timeout", type=float, default=120.0)
+    parser.add_argument("--recipe", default=None, help="time this training recipe's network (default: the small U-Net one)")
     args = parser.parse_args(argv)
-    out = RESULTS / f"scaling_{args.obs}.json"
-    settings = {"obs": args.obs, "repeats": args.repeats, "case_timeout_s": args.case_timeout}
+    network = {}
+    if args.recipe is not None:
+        from sheafpolicy.train.recipes import get_recipe
+
+        network = dict(get_recipe(args.recipe).train.get("policy", {}))
+    out = RESULTS / f"scaling_{args.obs}{'_' + args.recipe if args.recipe else ''}.json"
+    settings = {"obs": args.obs, "repeats": args.repeats, "case_timeout_s": args.case_timeout,
+                **({"recipe": args.recipe, "network": network} if args.recipe else {})}
     payload = json.loads(out.read_text()) if out.is_file() else {}
     if payload.get("settings") != settings:
         payload = {"settings": settings, "obs": args.obs, "cases": []}
@@ -145,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
                 case = {"method": method, "agents": n, "graph": graph}
                 pool = context.Pool(1)
                 try:
-                    case.update(pool.apply_async(run_case, (method, n, graph, args.obs, args.repeats)).get(args.case_timeout))
+                    case.update(pool.apply_async(run_case, (method, n, graph, args.obs, args.repeats, network))
+                                .get(args.case_timeout))
                 except multiprocessing.TimeoutError:
                     case["timeout_s"] = args.case_timeout
                 except ValueError as exc:  # a graph the family does not define at this N

@@ -43,6 +43,28 @@ def test_unstable_eta_is_refused_with_the_bound():
         sheaf.diffuse(torch.zeros(4, 2), 3, eta=0.6)
 
 
+def test_lambda_max_is_kept_until_the_maps_change(monkeypatch):
+    """diffuse checks its step against lambda_max on every call: the eigensolve runs once per maps' value."""
+    sheaf = CellularSheaf(AgentGraph.ring(5), 3, maps="general", init="random")
+    solves = []
+    eigvalsh = torch.linalg.eigvalsh
+    monkeypatch.setattr(torch.linalg, "eigvalsh", lambda a: solves.append(1) or eigvalsh(a))
+    first = sheaf.lambda_max()
+    for _ in range(3):
+        sheaf.diffuse(torch.randn(5, 3), 2, eta=0.01)
+    assert len(solves) == 1 and sheaf.lambda_max() == first
+    opt = torch.optim.SGD(sheaf.parameters(), lr=0.5)  # an optimiser step changes the maps in place
+    sheaf.energy(torch.randn(5, 3)).backward()
+    opt.step()
+    fresh = CellularSheaf(AgentGraph.ring(5), 3, maps="general")
+    fresh.load_state_dict(sheaf.state_dict())
+    assert sheaf.lambda_max() == pytest.approx(fresh.lambda_max()) and sheaf.lambda_max() != first
+    assert len(solves) == 3
+    state = {k: 2 * v for k, v in fresh.state_dict().items()}
+    fresh.load_state_dict(state)  # load_state_dict copies in place: recomputed too
+    assert fresh.lambda_max() == pytest.approx(4 * sheaf.lambda_max())
+
+
 def test_confidence_weighted_diffusion_moves_low_confidence_agents_more():
     sheaf = CellularSheaf(AgentGraph.chain(2), 2)
     x = torch.tensor([[0.0, 0.0], [1.0, 1.0]])

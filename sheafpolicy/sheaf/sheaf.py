@@ -2,6 +2,7 @@ r"""The cellular sheaf over an agent graph, with its operators."""
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import torch
@@ -61,6 +62,7 @@ class CellularSheaf(nn.Module):
         self.register_buffer("edges", graph.edges, persistent=False)
         self.maps: RestrictionMaps = make_maps(maps, self.layout, graph.edges, init=init)
         self.check_finite = check_finite
+        self._lambda_max_cache: tuple | None = None  # (key, value) of the last lambda_max
 
     # ------------------------------------------------------------- builders
     @classmethod
@@ -220,13 +222,33 @@ class CellularSheaf(nn.Module):
         return self.maps.anchor
 
     # --------------------------------------------------------------- spectrum
+    def _maps_state(self) -> tuple | None:
+        """What the maps' values are made of: each parameter and buffer of ``self.maps`` by its identity, storage
+        and in-place version (an optimiser step or ``load_state_dict`` bumps it; ``Tensor._version`` is
+        what autograd checks saved tensors with). None for maps computed outside the module (a
+        ``SheafLearner``'s), whose values it cannot track."""
+        if getattr(self.maps, "computed", None) is not None:
+            return None
+        return tuple((id(t), t.data_ptr(), t._version) for t in itertools.chain(self.maps.parameters(), self.maps.buffers()))
+
     @torch.no_grad()
     def lambda_max(self, iterations: int = 1000, tol: float = 1e-10) -> float:
         """Largest eigenvalue of ``L``: a dense eigensolve for small sheaves, power iteration above
         ``DENSE_SPECTRUM_LIMIT`` coordinates (an estimate from below). Computed on the CPU whatever
-        the sheaf's device (a float64 eigensolve, which MPS lacks; one number comes back anyway)."""
+        the sheaf's device (a float64 eigensolve, which MPS lacks; one number comes back anyway),
+        and kept until the maps change (:meth:`diffuse` checks its step against it on every call:
+        at 16 agents and 32-d stalks the eigensolve alone took 30 ms)."""
         if self.num_edges == 0:
             return 0.0
+        state = self._maps_state()
+        key = None if state is None else (state, iterations, tol)
+        if key is not None and self._lambda_max_cache is not None and self._lambda_max_cache[0] == key:
+            return self._lambda_max_cache[1]
+        value = self._compute_lambda_max(iterations, tol)
+        self._lambda_max_cache = (key, value)
+        return value
+
+    def _compute_lambda_max(self, iterations: int, tol: float) -> float:
         maps, edges, anchor = self.maps(), self.edges.cpu(), self._dtype_anchor().cpu()
         maps = None if maps is None else maps.cpu()
         if self.layout.node_total <= DENSE_SPECTRUM_LIMIT:
