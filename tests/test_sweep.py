@@ -54,7 +54,7 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     assert json.loads((run / "config.json").read_text())["method"] == "latenttom"
     assert json.loads((run / "config.json").read_text())["graph"] == "complete"
     assert json.loads((run / "config.json").read_text())["policy"]["restriction_maps"] == "identity"
-    assert "small budget" in (out / "results.md").read_text()
+    assert "cut to 2 steps and 1 demonstrations per N" in (out / "results.md").read_text()
     for figure in ("success.png", "latency.png", "training.png", "messages.png"):
         assert (out / figure).stat().st_size > 0
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.name in ("manifest.json", "inference.json", "summary.json")}

@@ -20,8 +20,10 @@ seeded episodes, and measured:
 Methods without a sheaf (``cdp``, ``nddp``) ignore the graph and the maps: one cell per ``N``.
 Like ``reproduce`` (whose run layout and keys it shares) it is resumable: a finished training,
 evaluation or measurement is skipped on a rerun, and one made with other settings is refused.
-The budget is ``--steps`` with the ``small`` preset unless ``--config`` gives a recipe; the
-output says which. Layout of ``--out``::
+The budget is ``--recipe`` (default the protocol's,
+:data:`~sheafpolicy.train.recipes.PROTOCOL_RECIPE`), its steps and demonstrations unless
+``--steps`` / ``--collect-episodes`` cut them, under ``--config`` if given; the output says which.
+Layout of ``--out``::
 
     data/n<N>.zarr                                   the expert data per N
     n<N>/<method>/<graph>_<maps>/seed_<k>/           a run directory (nddp, cdp: n<N>/<method>/seed_<k>/); latenttom_sl
@@ -231,10 +233,20 @@ def _fmt(value: float | None, spec: str = ".1f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _budget(args: argparse.Namespace) -> str:
+    """What the runs were trained with, in words: the recipe at its own budget, or cut, or a config file."""
+    recipe = get_recipe(args.recipe)
+    if args.config:
+        return f"recipe {args.recipe} under the config in {args.config}"
+    if (args.steps, args.collect_episodes) == (recipe.steps, recipe.demos):
+        return f"recipe {args.recipe} at its own budget" + (" (the protocol's)" if args.recipe == PROTOCOL_RECIPE else "")
+    return (f"recipe {args.recipe} cut to {args.steps} steps and {args.collect_episodes} demonstrations per N (its own: "
+            f"{recipe.steps} and {recipe.demos}): a smaller budget than the recipe's, so read the success as a smoke point")
+
+
 def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> None:
     command = "sheafpolicy sweep " + " ".join(args.argv)
-    budget = (f"the recipe in {args.config}" if args.config else
-              "the documented small budget (preset small): the 'policies that learn' recipe is not settled yet")
+    budget = _budget(args)
     header = ["N", "method", "graph", "maps", "success [95% CI]", "train samples/s", "train s", "latency p50/p99 ms",
               "peak MB", "msgs/step", "bytes/step"]
     table = [[r["n_arms"], r["method"], r["graph"], r["maps"],
