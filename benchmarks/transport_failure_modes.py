@@ -57,7 +57,7 @@ class PlatePath:
         return out
 
 
-def classify(row: dict[str, Any], path: np.ndarray, detour_y: float, zone: float, tilt_tol: float) -> str:
+def classify(row: dict[str, Any], path: np.ndarray, detour_y: float, zone: float, tilt_tol: float, pos_tol: float) -> str:
     """The failure class of one episode from its metrics ``row`` and plate path ``[T, 2]`` (module docstring)."""
     if row["success"]:
         return "success"
@@ -73,7 +73,7 @@ def classify(row: dict[str, Any], path: np.ndarray, detour_y: float, zone: float
         return "arm contact"
     if row["max_tilt"] > tilt_tol or row["max_yaw_err"] > tilt_tol:
         return "tilted or turned"
-    return "stalled short of the goal" if row["pos_err"] > row["pos_tol"] else "at the goal, not set down"
+    return "stalled short of the goal" if row["pos_err"] > pos_tol else "at the goal, not set down"
 
 
 def failure_modes(run_dir: str, episodes: int, seed: int, n_action_steps: int | None, sl: bool = False) -> dict[str, Any]:
@@ -82,12 +82,9 @@ def failure_modes(run_dir: str, episodes: int, seed: int, n_action_steps: int | 
     from sheafpolicy.envs.transport import TILT_TOL
     from sheafpolicy.evaluate.loading import load_run
     from sheafpolicy.evaluate.rollout import run_episode
-    from sheafpolicy.train.build import with_consensus_at_inference
 
     torch.set_num_threads(1)
-    policy, env, _ = load_run(run_dir)
-    if sl:
-        with_consensus_at_inference(policy)
+    policy, env, _ = load_run(run_dir, consensus_at_inference=sl)
     if not hasattr(env, "plate_pose"):
         raise ValueError(f"{run_dir} was trained on {env.metadata.get('name', type(env).__name__)}, not transport_n")
     recorder = PlatePath(env)
@@ -95,8 +92,8 @@ def failure_modes(run_dir: str, episodes: int, seed: int, n_action_steps: int | 
     classes: dict[str, list[int]] = {}
     for k in range(episodes):
         row, _ = run_episode(recorder, policy, seed + k, policy.cfg.n_obs_steps, executed)
-        label = classify({**row, "pos_tol": env.pos_tol}, np.array(recorder.path), env.detour_y,
-                         env.plate_radius + env.zone_radius, TILT_TOL)
+        label = classify(row, np.array(recorder.path), env.detour_y, env.plate_radius + env.zone_radius, TILT_TOL,
+                         env.pos_tol)
         classes.setdefault(label, []).append(k)
     env.close()
     return {"run": run_dir, "method": policy.cfg.method, "episodes": episodes, "seed": seed, "n_action_steps": executed,

@@ -37,16 +37,14 @@ def export_agents(checkpoint: str | Path, out: str | Path, use_ema: bool = True,
                   consensus_at_inference: bool = False) -> list[Path]:
     """Write the export of ``checkpoint`` to ``out``; returns the agent folders. ``consensus_at_inference``:
     a ``latenttom`` run exported as ``latenttom_sl`` (:func:`~sheafpolicy.train.build.with_consensus_at_inference`)."""
-    from sheafpolicy.train.build import load_policy, with_consensus_at_inference
+    from sheafpolicy.train.build import load_policy
     from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, current_umask, latest_checkpoint, require_state
 
     out = Path(out)
     _check_out(out)
     directory = latest_checkpoint(checkpoint)
-    policy, state = load_policy(directory, use_ema=use_ema)
+    policy, state = load_policy(directory, use_ema=use_ema, consensus_at_inference=consensus_at_inference)
     require_state(directory, state, "dataset_meta")
-    if consensus_at_inference:
-        with_consensus_at_inference(policy)
     cfg, meta = policy.cfg, state["dataset_meta"]
     if cfg.method == "cdp":
         raise ValueError("method 'cdp' is one centralized network: there is no per-agent policy to deploy")

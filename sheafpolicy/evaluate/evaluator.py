@@ -25,7 +25,7 @@ from sheafpolicy.evaluate.faults import AgentFaults, parse_faults
 from sheafpolicy.evaluate.loading import make_env_for
 from sheafpolicy.evaluate.rollout import lockstep_exact, run_episodes
 from sheafpolicy.policy.config import PolicyConfig
-from sheafpolicy.train.build import load_policy, with_consensus_at_inference
+from sheafpolicy.train.build import load_policy
 from sheafpolicy.train.checkpoint import latest_checkpoint, load_checkpoint
 from sheafpolicy.train.device import resolve_device
 
@@ -128,11 +128,10 @@ def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
     """The job's policy and at least ``n_envs`` envs of its task (made on demand, kept)."""
     key = (job.checkpoint, job.use_ema, job.device, job.n_action_steps, job.consensus_at_inference)
     if key not in _POLICIES:
-        policy, state = load_policy(job.checkpoint, use_ema=job.use_ema, device=job.device)
+        policy, state = load_policy(job.checkpoint, use_ema=job.use_ema, device=job.device,
+                                    consensus_at_inference=job.consensus_at_inference)
         if job.n_action_steps is not None:
             policy.cfg = dataclasses.replace(policy.cfg, n_action_steps=job.n_action_steps)
-        if job.consensus_at_inference:
-            with_consensus_at_inference(policy)
         _POLICIES[key] = (policy.eval(), state["dataset_meta"])
     policy, meta = _POLICIES[key]
     envs = _ENVS.setdefault((json.dumps([meta["task"], meta.get("options", {})], sort_keys=True), job.env_overrides), [])

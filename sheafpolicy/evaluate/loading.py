@@ -15,11 +15,13 @@ def make_env_for(meta: dict[str, Any], **overrides: Any):
     return make(meta["task"], **{**meta.get("options", {}), **overrides})
 
 
-def load_run(path: str | Path, use_ema: bool = True, env_overrides: dict[str, Any] | None = None, device: str = "cpu"):
+def load_run(path: str | Path, use_ema: bool = True, env_overrides: dict[str, Any] | None = None, device: str = "cpu",
+             consensus_at_inference: bool = False):
     """Load the newest checkpoint of a run (or a checkpoint directory) onto ``device`` and make its env
-    (the simulator runs on the CPU whatever the policy's device)."""
+    (the simulator runs on the CPU whatever the policy's device); ``consensus_at_inference``: a
+    ``latenttom`` run as ``latenttom_sl`` (``load_policy``'s)."""
     from sheafpolicy.train.build import load_policy
 
-    policy, state = load_policy(path, use_ema=use_ema, device=device)
+    policy, state = load_policy(path, use_ema=use_ema, device=device, consensus_at_inference=consensus_at_inference)
     env = make_env_for(state["dataset_meta"], **(env_overrides or {}))
     return policy, env, state

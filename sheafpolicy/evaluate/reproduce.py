@@ -66,7 +66,6 @@ from sheafpolicy.evaluate.loading import load_run
 from sheafpolicy.evaluate.plots import plot_frame_strip, plot_success_by_method, plot_success_vs_severity, plot_training_curves
 from sheafpolicy.evaluate.report import METRIC_LABELS, format_table, mean_std
 from sheafpolicy.policy.config import MESSAGE_METHODS, METHODS
-from sheafpolicy.train.build import with_consensus_at_inference
 from sheafpolicy.train.checkpoint import atomic_write_text
 from sheafpolicy.train.config import load_config, parse_overrides, read_config_file
 from sheafpolicy.train.device import check_device_name, resolve_device
@@ -241,9 +240,8 @@ def _write_figures(out: Path, args: argparse.Namespace, results: dict, runs: dic
     for method in results:
         if method == "cdp":  # one centralized embedding: nothing to compare across agents
             continue
-        policy, env, _ = load_run(runs[method, 0].run_dir, env_overrides=env_options, device=device)
-        if runs[method, 0].consensus_at_inference:
-            with_consensus_at_inference(policy)
+        policy, env, _ = load_run(runs[method, 0].run_dir, env_overrides=env_options, device=device,
+                                  consensus_at_inference=runs[method, 0].consensus_at_inference)
         figures.append(plot_consensus_pca(*consensus_embeddings(policy, env, EVAL_SEED), policy.cfg.agents,
                                           out / f"consensus_pca_{method}.png", title=f"{args.task} {method}"))
         env.close()

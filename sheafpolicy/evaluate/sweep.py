@@ -116,12 +116,9 @@ def measure_inference(run_dir: str, calls: int, consensus_at_inference: bool = F
 
     from sheafpolicy.evaluate.loading import load_run
     from sheafpolicy.policy import observation_batch
-    from sheafpolicy.train.build import with_consensus_at_inference
 
     torch.set_num_threads(1)
-    policy, env, _ = load_run(run_dir)
-    if consensus_at_inference:
-        with_consensus_at_inference(policy)
+    policy, env, _ = load_run(run_dir, consensus_at_inference=consensus_at_inference)
     obs, _ = env.reset(seed=EVAL_SEED)
     cfg = policy.cfg
     batch = observation_batch([obs], cfg.n_obs_steps)

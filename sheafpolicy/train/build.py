@@ -140,13 +140,15 @@ def missing_ema(directory: Path, state: dict[str, Any]) -> CheckpointError:
     return CheckpointError(f"checkpoint {directory} has no EMA weights ({why}); pass --no-ema (use_ema=False) for its raw weights")
 
 
-def load_policy(path: str | Path, use_ema: bool = True, device: str | torch.device = "cpu") -> tuple[LatentToMPolicy, dict[str, Any]]:
+def load_policy(path: str | Path, use_ema: bool = True, device: str | torch.device = "cpu",
+                consensus_at_inference: bool = False) -> tuple[LatentToMPolicy, dict[str, Any]]:
     """Rebuild the policy of a run directory (newest checkpoint) or checkpoint directory.
 
     use_ema: load the EMA weights (what evaluation should use); a checkpoint without them is an
     error naming ``use_ema=False`` (``--no-ema``), never a silent fall-back to the raw weights.
     device: where the policy goes (a name of :func:`~sheafpolicy.train.device.resolve_device` or a
     ``torch.device``); the weights are read onto the CPU first, so any checkpoint loads on any device.
+    consensus_at_inference: a ``latenttom`` run loaded as ``latenttom_sl`` (:func:`with_consensus_at_inference`).
     Returns ``(policy in eval mode, checkpoint state)``.
     """
     directory = latest_checkpoint(path)
@@ -169,4 +171,6 @@ def load_policy(path: str | Path, use_ema: bool = True, device: str | torch.devi
         policy.load_state_dict(weights, strict=True)
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint {directory}: its weights do not fit its policy_config: {str(exc).splitlines()[0]}") from None
+    if consensus_at_inference:
+        with_consensus_at_inference(policy)
     return policy.to(device if isinstance(device, torch.device) else resolve_device(device)).eval(), state
