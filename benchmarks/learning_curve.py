@@ -47,21 +47,21 @@ def cpu_seconds() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
-def load_records() -> list[dict]:
-    return json.loads(RESULTS.read_text()) if RESULTS.exists() else []
+def load_records(path: Path = RESULTS) -> list[dict]:
+    return json.loads(path.read_text()) if path.exists() else []
 
 
-def add_record(record: dict) -> list[dict]:
-    """Append ``record`` to the results file under its lock (several runs of this script may share
-    it), atomically; returns every record."""
+def add_record(record: dict, path: Path = RESULTS) -> list[dict]:
+    """Append ``record`` to the records file ``path`` under its lock (several runs of this script may
+    share it), atomically; returns every record."""
     from filelock import FileLock
 
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(str(RESULTS) + ".lock"):
-        records = [*load_records(), record]
-        tmp = RESULTS.with_suffix(".tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(path) + ".lock"):
+        records = [*load_records(path), record]
+        tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(records, indent=1))
-        os.replace(tmp, RESULTS)
+        os.replace(tmp, path)
     return records
 
 
@@ -83,16 +83,22 @@ def _episodes(path: Path) -> int:
     return ReplayBuffer.open(path).n_episodes
 
 
+def run_dir(root: Path, task: str, recipe_name: str, method: str, seed: int) -> Path:
+    """Where :func:`train` keeps the run of ``method`` (trained as, so ``latenttom`` for
+    ``latenttom_sl``) and ``seed``."""
+    return root / "runs" / task / recipe_name / (method if seed == 0 else f"{method}_seed{seed}")
+
+
 def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Path, points: int,
           seed: int) -> tuple[Path, float]:
     """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory
-    (``<method>`` for seed 0, ``<method>_seed<k>`` for the others) and CPU seconds."""
+    (:func:`run_dir`) and CPU seconds."""
     from sheafpolicy.train.cli import train_run
     from sheafpolicy.train.checkpoint import list_checkpoints
     from sheafpolicy.train.config import load_config
 
     steps = recipe.steps
-    run = root / "runs" / task / recipe_name / (method if seed == 0 else f"{method}_seed{seed}")
+    run = run_dir(root, task, recipe_name, method, seed)
     every = steps // points
     overrides = dict(recipe.train)
     config = load_config(None, [], base=dict(task=task, method=method, data=str(data), steps=steps, seed=seed,
