@@ -15,6 +15,7 @@ TASKS: dict[str, tuple[str, str, str]] = {
     "transport_n": ("sheafpolicy.envs.transport", "TransportEnv", "TransportExpert"),
     "relay_n": ("sheafpolicy.envs.relay", "RelayEnv", "RelayExpert"),
     "lift2": ("sheafpolicy.envs.robosuite_lift2", "Lift2Env", "Lift2Expert"),  # needs robosuite (the sim extra)
+    "handover2": ("sheafpolicy.envs.robosuite_handover2", "Handover2Env", "Handover2Expert"),  # needs robosuite
 }
 
 

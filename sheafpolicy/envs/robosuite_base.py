@@ -36,7 +36,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from sheafpolicy.envs.base import CON_VIEWS, Field, MultiArmEnv, express
+from sheafpolicy.envs.base import CON_VIEWS, Field, MultiArmEnv, express, wrap_angle
 from sheafpolicy.envs.scene import close_renderers_at_exit
 
 ENV_CONFIGURATIONS = ("parallel", "opposed")
@@ -135,9 +135,23 @@ class RobosuiteTwoArmEnv(MultiArmEnv):
         rel = self.grip_mat(arm) @ self._nominal[arm].T
         return float(np.arctan2(rel[1, 0], rel[0, 0]))
 
-    def nominal_finger_yaw(self, arm: int) -> float:
-        """World yaw (rad) of the axis arm ``arm``'s fingers close along at its nominal orientation."""
-        return float(np.arctan2(self._nominal[arm][1, 0], self._nominal[arm][0, 0]))
+    def yaw_across(self, arm: int, bar_yaw: float, prefer: float | None = None) -> float:
+        """The yaw command putting arm ``arm``'s fingers across a horizontal bar of world yaw ``bar_yaw``
+        (rad): of the two equivalent ones, the one nearest the arm's nominal (in [-pi/2, pi/2]), or with
+        ``prefer`` the one in the command's range nearest ``prefer`` (both count for a bar within 0.2 rad
+        of the range's edge, so the choice does not flip there)."""
+        base = np.arctan2(self._nominal[arm][1, 0], self._nominal[arm][0, 0])  # nominal finger axis (site x)
+        yaw = float(wrap_angle(2 * (bar_yaw + np.pi / 2 - base)) / 2)
+        if prefer is None:
+            return yaw
+        low, high = self.COMMAND_LOW[3], self.COMMAND_HIGH[3]
+        options = [y for y in (yaw - np.pi, yaw, yaw + np.pi) if low - 0.2 <= y <= high + 0.2]
+        return float(np.clip(min(options, key=lambda y: abs(y - prefer)), low, high))
+
+    def toward(self, arm: int, goal: np.ndarray, speed: float) -> np.ndarray:
+        """The command move ``[4]`` (units of ``MAX_STEP``) toward ``goal (x, y, z, yaw)``, each
+        component at most ``speed``: what an expert's action moves."""
+        return np.clip((goal - self.targets[arm]) / self.MAX_STEP, -speed, speed)
 
     def finger_opening(self, arm: int) -> float:
         q = self.robosuite.sim.data.qpos[self._finger_qpos[arm]]

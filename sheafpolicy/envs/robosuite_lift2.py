@@ -125,13 +125,9 @@ class Lift2Expert:
 
     @staticmethod
     def grasp_yaw(env: Lift2Env, arm: int) -> float:
-        """The yaw command putting arm ``arm``'s fingers across the pot's handle bars (the pot's y
-        axis), the one of the two equivalent ones nearest the arm's nominal."""
-        return float(wrap_angle(2 * (env.pot_yaw() + np.pi / 2 - env.nominal_finger_yaw(arm))) / 2)
-
-    def _toward(self, env: Lift2Env, arm: int, goal: np.ndarray, speed: float) -> np.ndarray:
-        """Command move (units of MAX_STEP) toward ``goal (x, y, z, yaw)``, at most ``speed``."""
-        return np.clip((goal - env.targets[arm]) / env.MAX_STEP, -speed, speed)
+        """The yaw command putting arm ``arm``'s fingers along the pot's y axis, across its handle bars
+        (which run along the pot's x axis)."""
+        return env.yaw_across(arm, env.pot_yaw())
 
     def act(self, env: Lift2Env) -> dict[str, np.ndarray]:
         actions = {}
@@ -149,12 +145,12 @@ class Lift2Expert:
                 goal = np.array([*handle[:2], handle[2] + self.above, yaw])
                 if np.linalg.norm(grip - goal[:3]) < self.REACHED and error < self.YAW_TOL:
                     self.phase[arm] = "descend"
-                move = self._toward(env, arm, goal, 1.0)
+                move = env.toward(arm, goal, 1.0)
             elif phase == "descend":
                 goal = np.array([*handle[:2], handle[2] - self.GRASP_DEPTH, yaw])
                 if np.linalg.norm(grip - goal[:3]) < self.REACHED:
                     self.phase[arm] = "close"
-                move = self._toward(env, arm, goal, 0.6)
+                move = env.toward(arm, goal, 0.6)
             else:  # close, then lift together
                 gripper, move = 1.0, np.zeros(4)
                 self.closed[arm] += 1
