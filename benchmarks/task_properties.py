@@ -104,6 +104,15 @@ def rows(episodes: int, seed: int) -> list[tuple]:
     out.append(("lift2_independent_open_loop", "lift2 expert, lift speeds drawn independently per arm, tilt feedback off",
                 "< 90% (fails more often)", lambda: rate_row(P.lift2_independent_rate(episodes, seed, False)),
                 at_most(0.89)))
+    out.append(("expert_handover2", "expert success, handover2 (robosuite TwoArmHandover, parallel)", ">= 90%",
+                lambda: rate_row(P.expert_rate("handover2", episodes, seed)), at_least(0.90)))
+    for idle, what in ((1, "arm 1 (the receiver) idle, arm 0 presents the hammer and lets go"),
+                       (0, "arm 0 (the giver) idle, arm 1 reaches for the hammer on the table")):
+        out.append((f"handover2_arm{idle}_idle", f"handover2, {what}", "<= 5%",
+                    lambda i=idle: rate_row(P.handover2_one_arm_rate(i, episodes, seed)), at_most(0.05)))
+    out.append(("handover2_independent", "handover2 expert, hand-off height drawn independently per arm",
+                "< 90% (fails more often)", lambda: rate_row(P.handover2_independent_rate(episodes, seed)),
+                at_most(0.89)))
     return out
 
 

@@ -20,7 +20,7 @@ from sheafpolicy.envs.registry import make, make_expert, run_controller_episode
 __all__ = ["Rate", "wilson_interval", "controller_rate", "expert_rate", "pusht2_one_arm_rate",
            "pusht2_without_yaw_feedback_rate", "pusht2_open_loop_yaw", "pour2_sides_rate", "transport_split_rate",
            "relay_independent_rate", "relay_one_arm_rate", "lift2_one_arm_rate", "lift2_without_tilt_feedback_rate",
-           "lift2_independent_rate"]
+           "lift2_independent_rate", "handover2_one_arm_rate", "handover2_independent_rate"]
 
 
 def wilson_interval(successes: int, episodes: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -185,3 +185,20 @@ def lift2_independent_rate(episodes: int, seed: int, tilt_feedback: bool = True,
     return controller_rate(make("lift2", **options),
                            lambda s: Lift2Expert(np.random.default_rng(s), tilt_gain=gain, independent=True),
                            episodes, seed)
+
+
+def handover2_one_arm_rate(idle: int, episodes: int, seed: int, **options) -> Rate:
+    """The handover2 expert with arm ``idle`` still: with the receiver (1) idle the giver presents
+    the hammer and lets go; with the giver (0) idle the receiver reaches for the hammer on the table."""
+    from sheafpolicy.envs.robosuite_handover2 import Handover2Expert
+
+    return controller_rate(make("handover2", **options),
+                           lambda s: Handover2Expert(np.random.default_rng(s), idle=(idle,)), episodes, seed)
+
+
+def handover2_independent_rate(episodes: int, seed: int, **options) -> Rate:
+    """The handover2 expert with the receiver drawing the hand-off point (its height band: the mode) on its own."""
+    from sheafpolicy.envs.robosuite_handover2 import Handover2Expert
+
+    return controller_rate(make("handover2", **options),
+                           lambda s: Handover2Expert(np.random.default_rng(s), independent=True), episodes, seed)

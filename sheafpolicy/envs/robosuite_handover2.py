@@ -102,24 +102,30 @@ class Handover2Expert:
     """State-feedback hand-over. The giver (arm 0) goes above one half of the handle (``GRASP_AT``
     from the centre) with its fingers across the handle, descends, closes, lifts by ``CLEAR`` and
     carries the hammer to the episode's hand-off point, turning its hand to the yaw that lays the
-    handle along y with the other half at +y, toward arm 1 (the half it takes is the one that the
-    turn leaves at -y, so which half is set by how the hammer lies). Once the hammer is there the
-    receiver (arm 1) goes above the other half, tracking the hammer's pose, descends and closes;
-    after ``CLOSE_STEPS`` the giver opens and rises. ``idle`` arms hold still and are not waited
-    for: a giver whose receiver is idle lets go once it has presented the hammer, a receiver whose
-    giver is idle reaches for the hammer where it lies.
+    handle along y with the other half at +y, toward arm 1 (it takes the half that this turn
+    leaves at -y, so which half is set by how the hammer lies). Meanwhile the receiver (arm 1)
+    waits ``STANDBY`` above where it expects the other half; once the giver holds the hammer still
+    with that half within ``CATCH_XY`` / ``CATCH_Z`` of there, it goes above the half (tracking the
+    hammer's pose), descends and closes; after ``CLOSE_STEPS`` the giver opens and rises. ``idle``
+    arms hold still and are not waited for: a giver whose receiver is idle lets go once it has
+    presented the hammer; a receiver whose giver is idle reaches for the hammer where it lies.
 
-    Per episode it draws the mode, the hand-off height (low or high, ``HANDOFF_Z``), the rest of the
-    hand-off point and the approach height. The receiver only moves once the hammer is presented,
-    and then to where it is: no draw needs the other arm's agreement.
+    Per episode it draws the mode, the hand-off height (low or high, ``HANDOFF_Z``), the rest of
+    the hand-off point (``HANDOFF_XY``) and the approach height. ``independent=True`` lets the
+    receiver draw its own hand-off point (what arms that sample the mode on their own do): in the
+    other height band it never reaches for the hammer, and the hand-off stalls.
     """
 
     GRASP_AT = 0.06  # m from the handle's centre
     #: the horizontal box the hand-off point is drawn from, per layout (within both arms' reach), and
     #: its two heights (the modes: low, high)
     HANDOFF_XY = {"parallel": (np.array([-0.25, -0.03]), np.array([-0.12, 0.03])),
-                  "opposed": (np.array([-0.07, -0.09]), np.array([0.07, -0.05]))}
-    HANDOFF_Z = ((1.00, 1.04), (1.10, 1.14))
+                  "opposed": (np.array([-0.07, -0.07]), np.array([0.07, -0.05]))}
+    HANDOFF_Z = {"parallel": ((0.98, 1.02), (1.12, 1.16)), "opposed": ((0.90, 0.94), (1.04, 1.08))}
+    STANDBY = 0.05  # the receiver waits this much higher than its approach height (m)
+    #: the receiver reaches for a presented hammer whose free half is this close to where it expects
+    #: it (m: horizontally, vertically): every point of a band, never the other band
+    CATCH_XY, CATCH_Z = 0.20, 0.07
     CLEAR = 0.10  # the giver lifts the hammer this high above its grasp before carrying it (m)
     CLOSE_STEPS = 10
     OPEN_STEPS = 10
@@ -128,14 +134,19 @@ class Handover2Expert:
     #: of two equivalent yaw commands, the arms take the one nearer this (where their wrists have room)
     PREFER_YAW = np.pi / 2
 
-    def __init__(self, rng: np.random.Generator | None = None, idle: tuple[int, ...] = ()):
+    def __init__(self, rng: np.random.Generator | None = None, idle: tuple[int, ...] = (), independent: bool = False):
         self.rng = rng or np.random.default_rng()
-        self.idle = tuple(idle)
+        self.idle, self.independent = tuple(idle), independent
+
+    def _draw_handoff(self, env: Handover2Env) -> tuple[int, np.ndarray]:
+        mode = int(self.rng.integers(2))
+        return mode, np.array([*self.rng.uniform(*self.HANDOFF_XY[env.env_configuration]),
+                               self.rng.uniform(*self.HANDOFF_Z[env.env_configuration][mode])])
 
     def reset(self, env: Handover2Env) -> None:
-        self.mode = int(self.rng.integers(2))
-        self.handoff = np.array([*self.rng.uniform(*self.HANDOFF_XY[env.env_configuration]),
-                                 self.rng.uniform(*self.HANDOFF_Z[self.mode])])
+        self.mode, self.handoff = self._draw_handoff(env)
+        self.receiver_mode, expected = self._draw_handoff(env) if self.independent else (self.mode, self.handoff)
+        self.expected = expected + [0.0, 2 * self.GRASP_AT, 0.0]  # where the receiver expects its half
         self.above = self.rng.uniform(0.06, 0.10)
         self.grasp_yaw = env.yaw_across(0, env.handle_yaw(), env.targets[0, 3])  # the hammer lies still
         self.present_yaw = env.yaw_across(0, np.pi / 2, self.PREFER_YAW)  # the giver's, the handle along y
@@ -143,7 +154,7 @@ class Handover2Expert:
         # the half that then lies at -y, the receiver the other
         head = env.handle_yaw() + self.present_yaw - self.grasp_yaw
         self.halves = (1.0, -1.0) if np.sin(head) < 0 else (-1.0, 1.0)
-        self.phase = ["approach", "wait"]
+        self.phase = ["approach", "standby"]
         self.count = [0, 0]
         self.lift_z = 0.0
 
@@ -192,11 +203,15 @@ class Handover2Expert:
 
     def _receiver(self, env: Handover2Env) -> tuple[np.ndarray, float]:
         phase, arm = self.phase[1], 1
-        if phase == "wait":
-            if self.phase[0] == "present" or 0 in self.idle:
-                self.phase[1] = "approach"
-            return np.zeros(4), -1.0
         point, yaw = env.handle_point(self.halves[1] * self.GRASP_AT), env.yaw_across(1, env.handle_yaw(), self.PREFER_YAW)
+        if phase == "standby":
+            off = point - self.expected
+            if 0 in self.idle or (self.phase[0] == "present" and np.hypot(*off[:2]) < self.CATCH_XY
+                                  and abs(off[2]) < self.CATCH_Z):
+                self.phase[1] = "approach"
+            goal = np.array([*self.expected[:2], self.expected[2] + self.above + self.STANDBY,
+                             env.yaw_across(1, np.pi / 2, self.PREFER_YAW)])
+            return env.toward(arm, goal, 1.0), -1.0
         if phase == "approach":
             goal = np.array([*point[:2], point[2] + self.above, yaw])
             if self._reached(env, arm, goal, self.YAW_TOL):
