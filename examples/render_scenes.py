@@ -21,6 +21,7 @@ SCENES = [
     ("relay_n", "relay_n", {"n_arms": 4}, 0, 14, True),
     ("relay_n12", "relay_n", {"n_arms": 12}, 0, 60, False),
     ("lift2", "lift2", {"obs_mode": "rgb", "image_size": 16}, 0, 50, False),  # robosuite's agentview
+    ("handover2", "handover2", {"obs_mode": "rgb", "image_size": 16}, 0, 136, False),  # the receiver closing
 ]
 
 

@@ -11,8 +11,9 @@ env is built: ``HAMMER_SEED`` fixes it (a 24 cm handle). The consensus state (wo
                                  (w, x, y, z; w >= 0; body z along the handle, toward the head) (4),
                                  both grip sites (3 + 3)
 
-The episode succeeds (terminates) when arm 1 grasps the handle, arm 0 touches no part of the
-hammer and the hammer's lowest point is ``HEIGHT`` (10 cm) above the table (robosuite's success).
+The episode succeeds (terminates) when arm 1 grasps the handle, arm 0 does not grasp the hammer
+(a grasp: both finger pads touch it) and the hammer's lowest point is ``HEIGHT`` (10 cm) above the
+table (robosuite's success).
 It fails at once when a hammer lifted by ``DROP_FROM`` falls back below ``DROP_BELOW``
 (``outcome="drop"``); else it is truncated at ``max_steps`` (``"timeout"``).
 """
@@ -24,7 +25,7 @@ import numpy as np
 from sheafpolicy.envs.base import Field, wrap_angle
 from sheafpolicy.envs.robosuite_base import RobosuiteTwoArmEnv, quaternion
 
-#: robosuite's seed at construction, which draws the hammer (handle 24.3 cm x 3.5 cm, 0.07 kg)
+#: robosuite's seed at construction, which draws the hammer (handle 24.3 cm x 3.5 cm, 0.073 kg)
 HAMMER_SEED = 1
 
 
@@ -92,8 +93,8 @@ class Handover2Env(RobosuiteTwoArmEnv):
             self.outcome = "drop"
 
     def metrics(self) -> dict:
-        """``height``: the hammer's lowest point above the table (m); ``arm0_grasp``: arm 0 touches the
-        hammer with both fingers; ``arm1_grasp``: arm 1 holds the handle."""
+        """``height``: the hammer's lowest point above the table top (m); ``arm0_grasp``: both of arm
+        0's finger pads touch the hammer; ``arm1_grasp``: both of arm 1's touch the handle."""
         return {"success": self.outcome == "success", "height": self.height, "max_height": self.max_height,
                 "arm0_grasp": bool(self.arm0_grasp), "arm1_grasp": bool(self.arm1_grasp), "outcome": self.outcome}
 
@@ -134,7 +135,8 @@ class Handover2Expert:
     #: of two equivalent yaw commands, the arms take the one nearer this (where their wrists have room)
     PREFER_YAW = np.pi / 2
 
-    def __init__(self, rng: np.random.Generator | None = None, idle: tuple[int, ...] = (), independent: bool = False):
+    def __init__(self, rng: np.random.Generator | None = None, idle: tuple[int, ...] = (),
+                 independent: bool = False):
         self.rng = rng or np.random.default_rng()
         self.idle, self.independent = tuple(idle), independent
 
@@ -163,19 +165,25 @@ class Handover2Expert:
         return (np.linalg.norm(env.grip_pos(arm) - goal[:3]) < Handover2Expert.REACHED
                 and abs(wrap_angle(env.grip_yaw(arm) - goal[3])) < yaw_tol)
 
-    def _giver(self, env: Handover2Env) -> tuple[np.ndarray, float]:
-        phase, arm = self.phase[0], 0
-        point, yaw = env.handle_point(self.halves[0] * self.GRASP_AT), env.yaw_across(0, env.handle_yaw(), self.grasp_yaw)
-        if phase == "approach":
+    def _reach(self, env: Handover2Env, arm: int, point: np.ndarray, yaw: float) -> np.ndarray:
+        """The move ``[4]`` of phases "approach" (to ``above`` over ``point`` at ``yaw``), then "descend"
+        (onto it), then "close"."""
+        if self.phase[arm] == "approach":
             goal = np.array([*point[:2], point[2] + self.above, yaw])
             if self._reached(env, arm, goal, self.YAW_TOL):
-                self.phase[0] = "descend"
-            return env.toward(arm, goal, 1.0), -1.0
-        if phase == "descend":
-            goal = np.array([*point, yaw])
-            if self._reached(env, arm, goal):
-                self.phase[0] = "close"
-            return env.toward(arm, goal, 0.6), -1.0
+                self.phase[arm] = "descend"
+            return env.toward(arm, goal, 1.0)
+        goal = np.array([*point, yaw])
+        if self._reached(env, arm, goal):
+            self.phase[arm] = "close"
+        return env.toward(arm, goal, 0.6)
+
+    def _giver(self, env: Handover2Env) -> tuple[np.ndarray, float]:
+        phase, arm = self.phase[0], 0
+        point = env.handle_point(self.halves[0] * self.GRASP_AT)
+        yaw = env.yaw_across(0, env.handle_yaw(), self.grasp_yaw)
+        if phase in ("approach", "descend"):
+            return self._reach(env, arm, point, yaw), -1.0
         if phase == "close":
             self.count[0] += 1
             if self.count[0] >= self.CLOSE_STEPS:
@@ -203,7 +211,8 @@ class Handover2Expert:
 
     def _receiver(self, env: Handover2Env) -> tuple[np.ndarray, float]:
         phase, arm = self.phase[1], 1
-        point, yaw = env.handle_point(self.halves[1] * self.GRASP_AT), env.yaw_across(1, env.handle_yaw(), self.PREFER_YAW)
+        point = env.handle_point(self.halves[1] * self.GRASP_AT)
+        yaw = env.yaw_across(1, env.handle_yaw(), self.PREFER_YAW)
         if phase == "standby":
             off = point - self.expected
             if 0 in self.idle or (self.phase[0] == "present" and np.hypot(*off[:2]) < self.CATCH_XY
@@ -212,16 +221,8 @@ class Handover2Expert:
             goal = np.array([*self.expected[:2], self.expected[2] + self.above + self.STANDBY,
                              env.yaw_across(1, np.pi / 2, self.PREFER_YAW)])
             return env.toward(arm, goal, 1.0), -1.0
-        if phase == "approach":
-            goal = np.array([*point[:2], point[2] + self.above, yaw])
-            if self._reached(env, arm, goal, self.YAW_TOL):
-                self.phase[1] = "descend"
-            return env.toward(arm, goal, 1.0), -1.0
-        if phase == "descend":
-            goal = np.array([*point, yaw])
-            if self._reached(env, arm, goal):
-                self.phase[1] = "close"
-            return env.toward(arm, goal, 0.6), -1.0
+        if phase in ("approach", "descend"):
+            return self._reach(env, arm, point, yaw), -1.0
         if phase == "close":
             self.count[1] += 1
             if self.count[1] >= self.CLOSE_STEPS:
