@@ -122,10 +122,10 @@ class Handover2Expert:
     #: its two heights (the modes: low, high)
     HANDOFF_XY = {"parallel": (np.array([-0.25, -0.03]), np.array([-0.12, 0.03])),
                   "opposed": (np.array([-0.07, -0.07]), np.array([0.07, -0.05]))}
-    HANDOFF_Z = {"parallel": ((0.98, 1.02), (1.12, 1.16)), "opposed": ((0.90, 0.94), (1.04, 1.08))}
+    HANDOFF_Z = {"parallel": ((0.98, 1.02), (1.12, 1.16)), "opposed": ((0.93, 0.95), (1.04, 1.06))}
     STANDBY = 0.05  # the receiver waits this much higher than its approach height (m)
     #: the receiver reaches for a presented hammer whose free half is this close to where it expects
-    #: it (m: horizontally, vertically): every point of a band, never the other band
+    #: it (m: horizontally, vertically): any point of its band, not the other (parallel: 10 cm apart)
     CATCH_XY, CATCH_Z = 0.20, 0.07
     CLEAR = 0.10  # the giver lifts the hammer this high above its grasp before carrying it (m)
     CLOSE_STEPS = 10
