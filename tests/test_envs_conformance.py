@@ -1,11 +1,16 @@
 """PettingZoo's own conformance tests on every task and variant, and strict options and actions."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from sheafpolicy.envs import make
+
+#: the robosuite scenes (the ``sim`` extra) are checked where robosuite is installed
+_ROBOSUITE = pytest.mark.skipif(importlib.util.find_spec("robosuite") is None, reason="needs robosuite (the sim extra)")
 
 VARIANTS = [
     ("pusht2", {}),
@@ -25,11 +30,13 @@ VARIANTS = [
     ("relay_n", {"n_arms": 6, "con_view": "partial"}),
     ("relay_n", {"n_arms": 4, "action_mode": "absolute", "con_view": "local", "graph": "complete"}),
     ("relay_n", {"n_arms": 3, "obs_mode": "both", "image_size": 16, "con_view": "partial"}),
+    *(pytest.param((task, options), marks=_ROBOSUITE) for task in ("lift2", "handover2")
+      for options in ({}, {"env_configuration": "opposed", "action_mode": "absolute"})),
 ]
 
 
 def _id(case):
-    task, options = case
+    task, options = case.values[0] if hasattr(case, "values") else case
     return task + "".join(f"-{k}={v}" for k, v in options.items())
 
 

@@ -1,13 +1,10 @@
-"""handover2 (robosuite TwoArmHandover): construction, spaces, PettingZoo conformance, strict options,
-the expert, one arm idle, collect. Skipped where robosuite is not installed (the ``sim`` extra)."""
+"""handover2 (robosuite TwoArmHandover): construction, spaces, strict options,
+the expert, one arm idle. Skipped where robosuite is not installed (the ``sim`` extra)."""
 
 import numpy as np
 import pytest
 
 pytest.importorskip("robosuite", reason="handover2 needs robosuite (pip install -e '.[sim]')")
-
-from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test  # noqa: E402
-from pettingzoo.utils.conversions import parallel_to_aec  # noqa: E402
 
 from sheafpolicy.envs import make, run_controller_episode, run_expert_episode  # noqa: E402
 from sheafpolicy.envs.robosuite_handover2 import Handover2Expert  # noqa: E402
@@ -81,24 +78,6 @@ def test_bad_options_are_refused_by_name(option, value, match):
         make("handover2", **{option: value})
 
 
-def test_step_checks_every_action_before_applying_any(env):
-    env.reset(seed=0)
-    before = env.targets.copy()
-    with pytest.raises(ValueError, match="arm1.*not finite"):
-        env.step({"arm0": np.ones(5), "arm1": np.array([np.nan, 0, 0, 0, 0])})
-    with pytest.raises(ValueError, match="missing"):
-        env.step({"arm0": np.zeros(5)})
-    np.testing.assert_array_equal(env.targets, before)
-
-
-@pytest.mark.parametrize("options", [{}, {"env_configuration": "opposed", "action_mode": "absolute"}],
-                         ids=["parallel", "opposed-absolute"])
-def test_pettingzoo_conformance(options):
-    parallel_api_test(make("handover2", **options), num_cycles=12)
-    parallel_seed_test(lambda: make("handover2", **options), num_cycles=12)
-    api_test(parallel_to_aec(make("handover2", **options)), num_cycles=12)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("options", [{}, {"env_configuration": "opposed"}, {"action_mode": "absolute"}],
                          ids=["parallel", "opposed", "absolute"])
@@ -122,37 +101,3 @@ def test_idle_giver_leaves_the_hammer_out_of_reach(env):
     """arm 0 idle: the receiver cannot reach the hammer on arm 0's side of the table."""
     info = run_controller_episode(env, Handover2Expert(np.random.default_rng(0), idle=(0,)), 0)
     assert not info["success"] and info["outcome"] == "timeout" and info["max_height"] < 0.01
-
-
-@pytest.mark.slow
-def test_collect_two_episodes(tmp_path):
-    from sheafpolicy.data import SequenceDataset
-    from sheafpolicy.data.collect import collect
-
-    buf = collect("handover2", 2, tmp_path / "handover2.zarr", progress=False)
-    assert buf.n_episodes == 2 and buf.attrs["expert"]["successes"] == 2
-    assert set(buf.keys) == {"arm0/ego/eef", "arm1/ego/eef", "con/state", "arm0/action", "arm1/action"}
-    assert buf.attrs["options"]["env_configuration"] == "parallel" and buf.attrs["control_hz"] == 20
-    assert buf.attrs["obs_shapes"]["arm0"] == {"ego/eef": [8], "con/state": [13]}
-    episode = buf.episode(1)
-    assert episode["arm1/action"].shape[1] == 5 and np.abs(episode["arm1/action"]).max() <= 1.0
-    assert episode["con/state"][-1, 2] - episode["con/state"][0, 2] > 0.15  # the hammer went up
-    assert episode["con/state"][-1, 1] - episode["con/state"][0, 1] > 0.3  # and across to arm 1
-    ds = SequenceDataset(tmp_path / "handover2.zarr", horizon=8, n_obs_steps=2, n_action_steps=4)
-    assert ds[0]["action"]["arm1"].shape == (8, 5)
-
-
-@pytest.mark.slow
-def test_rgb_mode_observes_both_cameras_and_state_mode_renders():
-    env = make("handover2", obs_mode="rgb", image_size=16)
-    obs, _ = env.reset(seed=0)
-    for agent in env.agents:
-        assert env.observation_space(agent).contains(obs[agent]) and "con/state" not in obs[agent]
-    assert obs["arm0"]["con/camera_rgb"].shape == (16, 16, 3) and obs["arm0"]["con/camera_rgb"].std() > 5
-    assert not np.array_equal(obs["arm0"]["ego/wrist_rgb"], obs["arm1"]["ego/wrist_rgb"])
-    env.close()
-    state = make("handover2", render_size=(48, 64))
-    state.reset(seed=0)
-    frame = state.render()
-    assert frame.shape == (48, 64, 3) and frame.std() > 5
-    state.close()

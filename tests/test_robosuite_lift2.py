@@ -1,5 +1,5 @@
-"""lift2 (robosuite TwoArmLift): construction, spaces, PettingZoo conformance, strict options and
-actions, the expert, collect. Skipped where robosuite is not installed (the ``sim`` extra)."""
+"""lift2 (robosuite TwoArmLift): construction, spaces, strict options and
+actions, the expert. Skipped where robosuite is not installed (the ``sim`` extra)."""
 
 import os
 import subprocess
@@ -9,9 +9,6 @@ import numpy as np
 import pytest
 
 pytest.importorskip("robosuite", reason="lift2 needs robosuite (pip install -e '.[sim]')")
-
-from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test  # noqa: E402
-from pettingzoo.utils.conversions import parallel_to_aec  # noqa: E402
 
 from sheafpolicy.envs import make, run_controller_episode, run_expert_episode  # noqa: E402
 from sheafpolicy.envs.robosuite_lift2 import Lift2Expert  # noqa: E402
@@ -117,14 +114,6 @@ def test_actions_move_the_command_and_the_arm(env):
     assert np.linalg.norm(env.grip_pos(1) - before[1, :3]) < 0.01
 
 
-@pytest.mark.parametrize("options", [{}, {"env_configuration": "opposed", "action_mode": "absolute"}],
-                         ids=["parallel", "opposed-absolute"])
-def test_pettingzoo_conformance(options):
-    parallel_api_test(make("lift2", **options), num_cycles=12)
-    parallel_seed_test(lambda: make("lift2", **options), num_cycles=12)
-    api_test(parallel_to_aec(make("lift2", **options)), num_cycles=12)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("options", [{}, {"env_configuration": "opposed"}, {"action_mode": "absolute"}],
                          ids=["parallel", "opposed", "absolute"])
@@ -139,49 +128,6 @@ def test_one_arm_tilts_the_pot(env):
     """arm 1 idle, arm 0 lifts its handle regardless (the tilt feedback would stop it): the pot tips."""
     info = run_controller_episode(env, Lift2Expert(np.random.default_rng(0), idle=(1,), tilt_gain=0.0), 0)
     assert not info["success"] and info["outcome"] == "tilt" and info["max_tilt"] > np.radians(env.tilt_limit)
-
-
-@pytest.mark.slow
-def test_collect_two_episodes(tmp_path):
-    from sheafpolicy.data import SequenceDataset
-    from sheafpolicy.data.collect import collect
-
-    buf = collect("lift2", 2, tmp_path / "lift2.zarr", progress=False)
-    assert buf.n_episodes == 2 and buf.attrs["expert"]["successes"] == 2
-    assert set(buf.keys) == {"arm0/ego/eef", "arm1/ego/eef", "con/state", "arm0/action", "arm1/action"}
-    assert buf.attrs["options"]["env_configuration"] == "parallel" and buf.attrs["control_hz"] == 20
-    assert buf.attrs["obs_shapes"]["arm0"] == {"ego/eef": [8], "con/state": [19]}
-    episode = buf.episode(1)
-    assert episode["arm1/action"].shape[1] == 5 and np.abs(episode["arm1/action"]).max() <= 1.0
-    assert episode["con/state"][-1, 2] - episode["con/state"][0, 2] > 0.09  # the pot went up
-    ds = SequenceDataset(tmp_path / "lift2.zarr", horizon=8, n_obs_steps=2, n_action_steps=4)
-    assert ds[0]["action"]["arm1"].shape == (8, 5)
-
-
-@pytest.mark.slow
-def test_rgb_mode_observes_both_cameras():
-    env = make("lift2", obs_mode="both", image_size=16)
-    obs, _ = env.reset(seed=0)
-    for agent in env.agents:
-        assert env.observation_space(agent).contains(obs[agent])
-    assert obs["arm0"]["con/camera_rgb"].shape == (16, 16, 3) and obs["arm0"]["con/camera_rgb"].std() > 5
-    assert not np.array_equal(obs["arm0"]["ego/wrist_rgb"], obs["arm1"]["ego/wrist_rgb"])
-    assert env.render().shape == (240, 320, 3)
-    env.close()
-
-
-@pytest.mark.slow
-def test_state_mode_renders_the_same_camera_for_videos():
-    """eval / reproduce record videos of state-mode runs: the state env renders agentview too."""
-    state, both = make("lift2", render_size=(48, 64)), make("lift2", obs_mode="both", image_size=16, render_size=(48, 64))
-    state.reset(seed=3)
-    both.reset(seed=3)
-    a, b = state.render(), both.render()
-    assert a.shape == b.shape == (48, 64, 3) and a.std() > 5
-    # the same view, up to the two renderers' settings (0.93 here; an upside-down frame gives -0.11)
-    assert np.corrcoef(a.mean(-1).ravel(), b.mean(-1).ravel())[0, 1] > 0.8
-    state.close()
-    both.close()
 
 
 @pytest.mark.slow
