@@ -34,8 +34,9 @@ would grip the box there:
 - ``success``;
 - ``dropped, receiver at the other point`` / ``stalled, receiver at the other point``: the box at
   one hand-off point, the receiver at the other: the pair did not agree on the point;
-- ``dropped, receiver at the point``: the receiver near the box's point but not holding when the
-  giver let go: it closed too late, or short of the box (timing or precision);
+- ``dropped, receiver at the point`` / ``stalled, receiver at the point``: the receiver near the
+  box's point but not holding when the giver let go (it closed too late, or short of the box:
+  timing or precision), or when the box stopped;
 - ``dropped, receiver at no point`` / ``stalled, receiver at no point``: the box at a point, the
   receiver not at either (late, or elsewhere);
 - ``dropped away from the points`` / ``stalled away from the points``: the giver let go (or
@@ -137,9 +138,7 @@ def classify_relay(row: dict[str, Any], frames: list[dict[str, np.ndarray]], env
     if not any(at):
         return f"{kind}, receiver at no point"
     same = at[int(np.argmax(box_at))]
-    if kind == "stalled" or not same:
-        return f"{kind}, receiver at {'the' if same else 'the other'} point"
-    return "dropped, receiver at the point"
+    return f"{kind}, receiver at {'the' if same else 'the other'} point"
 
 
 #: task -> (what to record after every step, how to classify an episode)
