@@ -70,6 +70,8 @@ class RobosuiteTwoArmEnv(MultiArmEnv):
     COMMAND_LOW = np.array([-0.45, -0.6, 0.8, -np.pi / 2])
     COMMAND_HIGH = np.array([0.45, 0.6, 1.4, np.pi / 2])
     GRIPPER = True
+    #: an expert's tolerances for a reached pose (:meth:`reached`): m, rad
+    REACHED, YAW_TOL = 0.012, 0.1
 
     def __init__(self, task_options: dict, env_configuration: str = "parallel", obs_mode: str = "state",
                  con_view: str = "shared", image_size: int = 84, max_steps: int | None = None,
@@ -152,6 +154,21 @@ class RobosuiteTwoArmEnv(MultiArmEnv):
         """The command move ``[4]`` (units of ``MAX_STEP``) toward ``goal (x, y, z, yaw)``, each
         component at most ``speed``: what an expert's action moves."""
         return np.clip((goal - self.targets[arm]) / self.MAX_STEP, -speed, speed)
+
+    def reached(self, arm: int, goal: np.ndarray, yaw_tol: float = np.inf) -> bool:
+        """Arm ``arm``'s grip site within ``REACHED`` of ``goal (x, y, z, yaw)``, its yaw within ``yaw_tol``."""
+        return (np.linalg.norm(self.grip_pos(arm) - goal[:3]) < self.REACHED
+                and abs(wrap_angle(self.grip_yaw(arm) - goal[3])) < yaw_tol)
+
+    def grasp_move(self, arm: int, phase: str, point: np.ndarray, yaw: float, above: float) -> tuple[np.ndarray, str]:
+        """An expert's grasp: in ``phase`` "approach" the move ``[4]`` to ``above`` over ``point`` at
+        ``yaw`` (full speed), in "descend" onto ``point`` (0.6); and the next phase ("descend" once the
+        approach is reached within ``YAW_TOL``, "close" once the descent is)."""
+        if phase == "approach":
+            goal = np.array([*point[:2], point[2] + above, yaw])
+            return self.toward(arm, goal, 1.0), "descend" if self.reached(arm, goal, self.YAW_TOL) else phase
+        goal = np.array([*point, yaw])
+        return self.toward(arm, goal, 0.6), "close" if self.reached(arm, goal) else phase
 
     def finger_opening(self, arm: int) -> float:
         q = self.robosuite.sim.data.qpos[self._finger_qpos[arm]]

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sheafpolicy.envs.base import Field, wrap_angle
+from sheafpolicy.envs.base import Field
 from sheafpolicy.envs.robosuite_base import RobosuiteTwoArmEnv, quaternion
 
 #: robosuite's seed at construction, which draws the hammer (handle 24.3 cm x 3.5 cm, 0.073 kg)
@@ -130,8 +130,6 @@ class Handover2Expert:
     CLEAR = 0.10  # the giver lifts the hammer this high above its grasp before carrying it (m)
     CLOSE_STEPS = 10
     OPEN_STEPS = 10
-    REACHED = 0.012  # m
-    YAW_TOL = 0.1  # rad
     #: of two equivalent yaw commands, the arms take the one nearer this (where their wrists have room)
     PREFER_YAW = np.pi / 2
 
@@ -160,30 +158,13 @@ class Handover2Expert:
         self.count = [0, 0]
         self.lift_z = 0.0
 
-    @staticmethod
-    def _reached(env: Handover2Env, arm: int, goal: np.ndarray, yaw_tol: float = np.inf) -> bool:
-        return (np.linalg.norm(env.grip_pos(arm) - goal[:3]) < Handover2Expert.REACHED
-                and abs(wrap_angle(env.grip_yaw(arm) - goal[3])) < yaw_tol)
-
-    def _reach(self, env: Handover2Env, arm: int, point: np.ndarray, yaw: float) -> np.ndarray:
-        """The move ``[4]`` of phases "approach" (to ``above`` over ``point`` at ``yaw``), then "descend"
-        (onto it), then "close"."""
-        if self.phase[arm] == "approach":
-            goal = np.array([*point[:2], point[2] + self.above, yaw])
-            if self._reached(env, arm, goal, self.YAW_TOL):
-                self.phase[arm] = "descend"
-            return env.toward(arm, goal, 1.0)
-        goal = np.array([*point, yaw])
-        if self._reached(env, arm, goal):
-            self.phase[arm] = "close"
-        return env.toward(arm, goal, 0.6)
-
     def _giver(self, env: Handover2Env) -> tuple[np.ndarray, float]:
         phase, arm = self.phase[0], 0
         point = env.handle_point(self.halves[0] * self.GRASP_AT)
         yaw = env.yaw_across(0, env.handle_yaw(), self.grasp_yaw)
         if phase in ("approach", "descend"):
-            return self._reach(env, arm, point, yaw), -1.0
+            move, self.phase[arm] = env.grasp_move(arm, phase, point, yaw, self.above)
+            return move, -1.0
         if phase == "close":
             self.count[0] += 1
             if self.count[0] >= self.CLOSE_STEPS:
@@ -191,12 +172,12 @@ class Handover2Expert:
             return np.zeros(4), 1.0
         if phase == "lift":
             goal = np.array([*env.targets[arm, :2], self.lift_z, env.targets[arm, 3]])
-            if env.grip_pos(arm)[2] > self.lift_z - self.REACHED:
+            if env.grip_pos(arm)[2] > self.lift_z - env.REACHED:
                 self.phase[0] = "carry"
             return env.toward(arm, goal, 0.6), 1.0
         if phase in ("carry", "present"):
             goal = np.array([*self.handoff, self.present_yaw])
-            if phase == "carry" and self._reached(env, arm, goal, self.YAW_TOL):
+            if phase == "carry" and env.reached(arm, goal, env.YAW_TOL):
                 self.phase[0] = "present"
             if phase == "present" and (self.phase[1] == "hold" or 1 in self.idle):
                 self.phase[0], self.count[0] = "release", 0
@@ -222,7 +203,8 @@ class Handover2Expert:
                              env.yaw_across(1, np.pi / 2, self.PREFER_YAW)])
             return env.toward(arm, goal, 1.0), -1.0
         if phase in ("approach", "descend"):
-            return self._reach(env, arm, point, yaw), -1.0
+            move, self.phase[arm] = env.grasp_move(arm, phase, point, yaw, self.above)
+            return move, -1.0
         if phase == "close":
             self.count[1] += 1
             if self.count[1] >= self.CLOSE_STEPS:

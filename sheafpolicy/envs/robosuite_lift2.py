@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sheafpolicy.envs.base import Field, check_option, wrap_angle
+from sheafpolicy.envs.base import Field, check_option
 from sheafpolicy.envs.robosuite_base import RobosuiteTwoArmEnv, quaternion
 
 
@@ -107,8 +107,6 @@ class Lift2Expert:
     TILT_GAIN = 1.0
 
     CLOSE_STEPS = 10
-    REACHED = 0.012  # m
-    YAW_TOL = 0.1  # rad
     GRASP_DEPTH = 0.0  # grip site below the handle's site (m)
 
     def __init__(self, rng: np.random.Generator | None = None, tilt_gain: float = TILT_GAIN, idle: tuple[int, ...] = (),
@@ -138,19 +136,10 @@ class Lift2Expert:
             if arm in self.idle:
                 actions[agent] = env.hold_action(agent)
                 continue
-            handle, yaw = env.handle_pos(arm), self.grasp_yaw(env, arm)
-            grip, error = env.grip_pos(arm), abs(wrap_angle(env.grip_yaw(arm) - yaw))
             phase, gripper = self.phase[arm], -1.0
-            if phase == "approach":
-                goal = np.array([*handle[:2], handle[2] + self.above, yaw])
-                if np.linalg.norm(grip - goal[:3]) < self.REACHED and error < self.YAW_TOL:
-                    self.phase[arm] = "descend"
-                move = env.toward(arm, goal, 1.0)
-            elif phase == "descend":
-                goal = np.array([*handle[:2], handle[2] - self.GRASP_DEPTH, yaw])
-                if np.linalg.norm(grip - goal[:3]) < self.REACHED:
-                    self.phase[arm] = "close"
-                move = env.toward(arm, goal, 0.6)
+            if phase in ("approach", "descend"):
+                point = env.handle_pos(arm) - [0.0, 0.0, self.GRASP_DEPTH]
+                move, self.phase[arm] = env.grasp_move(arm, phase, point, self.grasp_yaw(env, arm), self.above)
             else:  # close, then lift together
                 gripper, move = 1.0, np.zeros(4)
                 self.closed[arm] += 1
