@@ -49,6 +49,10 @@ def _long_with(**policy: Any) -> Recipe:
 # current observation
 _TO_END = dataclasses.replace(_LONG, train={**_LONG.train, "windows_to_episode_end": True})
 
+# _TO_END with Diffusion Policy's own head, its 1-D U-Net at the old demo's [32, 64], in place of
+# the residual MLP, at half the steps (a U-Net step costs about 4x an MLP step here)
+_UNET_TO_END = dataclasses.replace(_TO_END, steps=12000, train={**_TO_END.train, "policy": {
+    "head": "unet", "horizon": 16, "n_action_steps": 2, "down_dims": [32, 64]}})
 
 RECIPES: dict[str, Recipe] = {
     # the old demo's network and lr, as in issue 10's check (two [32, 64] U-Nets, horizon 8)
@@ -85,6 +89,9 @@ RECIPES: dict[str, Recipe] = {
     # _TO_END on twice and four times the demonstrations
     "mlp_h16_abs_long_to_end_1200": dataclasses.replace(_TO_END, demos=1200),
     "mlp_h16_abs_long_to_end_2400": dataclasses.replace(_TO_END, demos=2400),
+    "unet_h16_abs_to_end": _UNET_TO_END,
+    # the same trained to 20000 steps (about 17 CPU minutes; at 12000 it was still rising)
+    "unet_h16_abs_to_end_20k": dataclasses.replace(_UNET_TO_END, steps=20000),
     # _TO_END trained half as long again (transport_n had not flattened at 24000 steps)
     "mlp_h16_abs_to_end_36k": dataclasses.replace(_TO_END, steps=36000),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
