@@ -212,33 +212,41 @@ def write_table(records: list[dict], task: str) -> None:
 
 
 def plot(records: list[dict], task: str) -> None:
-    """Success (with 95% intervals) against steps: one panel per variant, a line per (method, recipe,
-    actions per plan, seed)."""
+    """Success (with 95% intervals) against steps: one panel per (variant, method), a line per
+    (recipe, actions per plan, seed); a recipe keeps its colour in every panel, the seed sets the
+    line style and the actions per plan the marker."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    mine = [r for r in records if r["task"] == task]
-    variants = sorted({r["variant"] for r in mine})
-    if not variants:
+    curves = _curves(records, task)
+    panels = sorted({key[:2] for key in curves})
+    if not panels:
         return
-    fig, axes = plt.subplots(1, len(variants), figsize=(5.5 * len(variants), 4), squeeze=False)
-    for ax, variant in zip(axes[0], variants):
-        for key, curve in _curves(mine, task).items():
-            if key[0] != variant:
+    recipes = sorted({key[2] for key in curves})
+    colours = {recipe: plt.get_cmap("tab20")(i % 20) for i, recipe in enumerate(recipes)}
+    executed_values = sorted({key[3] for key in curves})
+    markers = {k: "osD^v"[i % 5] for i, k in enumerate(executed_values)}
+    ncols = min(2, len(panels))
+    nrows = -(-len(panels) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(9.5 * ncols, 3.4 * nrows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (variant, method) in zip(axes.flat, panels):
+        for (v, m, recipe, executed, seed), curve in curves.items():
+            if (v, m) != (variant, method):
                 continue
-            _, method, recipe, executed, seed = key
             steps, rate, lo, hi = zip(*((r["step"], r["success"], *r["ci95"]) for r in curve))
-            label = f"{method} / {recipe} / act {executed}" + (f" / seed {seed}" if seed else "")
-            line, = ax.plot(steps, rate, marker="o", label=label)
-            ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
-        ax.set(title=f"{task} ({variant})", xlabel="training steps", ylabel="success", ylim=(0, 1))
+            ax.plot(steps, rate, marker=markers[executed], linestyle=("-", "--", ":", "-.")[seed % 4],
+                    color=colours[recipe], label=f"{recipe} / act {executed}" + (f" / seed {seed}" if seed else ""))
+            ax.fill_between(steps, lo, hi, color=colours[recipe], alpha=0.08)
+        ax.set(title=f"{task} ({variant}): {method}", xlabel="training steps", ylabel="success", ylim=(0, 1))
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     fig.tight_layout()
     out = ROOT / "docs" / "images" / f"learning_curve_{task}.png"
-    fig.savefig(out, dpi=110)
+    fig.savefig(out, dpi=100)
     plt.close(fig)
 
 
