@@ -90,7 +90,7 @@ RECIPES: dict[str, Recipe] = {
     "mlp_h16_abs_long_to_end_1200": dataclasses.replace(_TO_END, demos=1200),
     "mlp_h16_abs_long_to_end_2400": dataclasses.replace(_TO_END, demos=2400),
     "unet_h16_abs_to_end": _UNET_TO_END,
-    # the same trained to 20000 steps (about 17 CPU minutes; at 12000 it was still rising)
+    # the same trained to 20000 steps (17.8-19.7 CPU minutes measured; at 12000 it was still rising)
     "unet_h16_abs_to_end_20k": dataclasses.replace(_UNET_TO_END, steps=20000),
     # _TO_END trained half as long again (transport_n had not flattened at 24000 steps)
     "mlp_h16_abs_to_end_36k": dataclasses.replace(_TO_END, steps=36000),
