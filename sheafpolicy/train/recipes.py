@@ -54,6 +54,9 @@ _TO_END = dataclasses.replace(_LONG, train={**_LONG.train, "windows_to_episode_e
 _UNET_TO_END = dataclasses.replace(_TO_END, steps=12000, train={**_TO_END.train, "policy": {
     "head": "unet", "horizon": 16, "n_action_steps": 2, "down_dims": [32, 64]}})
 
+_UNET_YAWSPREAD = dataclasses.replace(_UNET_TO_END, steps=16000, env={**_ABSOLUTE, "goal_yaw_spread_deg": 8.0},
+                                      eval_env={"goal_yaw_spread_deg": 0.0})
+
 RECIPES: dict[str, Recipe] = {
     # the old demo's network and lr, as in issue 10's check (two [32, 64] U-Nets, horizon 8)
     "unet_h8": Recipe(120, 6000, {"batch_size": 32, "lr": 1e-3, "warmup_steps": 50,
@@ -92,6 +95,15 @@ RECIPES: dict[str, Recipe] = {
     "unet_h16_abs_to_end": _UNET_TO_END,
     # the same trained to 20000 steps (17.8-19.7 CPU minutes measured; at 12000 it was still rising)
     "unet_h16_abs_to_end_20k": dataclasses.replace(_UNET_TO_END, steps=20000),
+    # the U-Net half as wide again, [48, 96], at the steps that fit the same CPU time (a step costs
+    # about 1.5x: 71 ms against 48 ms at batch 64, one thread)
+    "unet_wide_h16_abs_to_end": dataclasses.replace(_UNET_TO_END, steps=13000, train={**_UNET_TO_END.train, "policy": {
+        **_UNET_TO_END.train["policy"], "down_dims": [48, 96]}}),
+    # _UNET_TO_END on mlp_h16_abs_long_yawspread's demonstrations (the goal turned up to 8 deg from
+    # the T's start), evaluated on the task's own starts, at 16000 steps (at 20000 a run took 23.7
+    # CPU minutes with another training beside it, over the 20-minute budget)
+    "unet_h16_abs_yawspread": _UNET_YAWSPREAD,
+    "unet_h16_abs_yawspread_20k": dataclasses.replace(_UNET_YAWSPREAD, steps=20000),
     # _TO_END trained half as long again (transport_n had not flattened at 24000 steps)
     "mlp_h16_abs_to_end_36k": dataclasses.replace(_TO_END, steps=36000),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
