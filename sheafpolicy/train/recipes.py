@@ -104,6 +104,9 @@ RECIPES: dict[str, Recipe] = {
     # CPU minutes with another training beside it, over the 20-minute budget)
     "unet_h16_abs_yawspread": _UNET_YAWSPREAD,
     "unet_h16_abs_yawspread_20k": dataclasses.replace(_UNET_YAWSPREAD, steps=20000),
+    # the same with the goal turned up to 12 deg (the expert: 40/40 at 12 and 14 deg): the U-Net's
+    # failures end turned 7-13 deg, beyond the 8 deg corrections the demonstrations above show
+    "unet_h16_abs_yawspread12": dataclasses.replace(_UNET_YAWSPREAD, env={**_ABSOLUTE, "goal_yaw_spread_deg": 12.0}),
     # _TO_END trained half as long again (transport_n had not flattened at 24000 steps)
     "mlp_h16_abs_to_end_36k": dataclasses.replace(_TO_END, steps=36000),
     # mlp_h16_abs with pusht2's T shown relative to its goal pose (object_view="goal")
