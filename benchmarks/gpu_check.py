@@ -30,7 +30,7 @@ the process is killed as unfinished):
 2. training samples/s (one AdamW step on a batch of ``--batch``, LatentToM) for each preset,
    fp32 and bf16, eager;
 3. the default budget of ``reproduce --task pusht2``: every method trained ``--budget-steps``
-   steps with the protocol's recipe (``PROTOCOL_RECIPE``: its network, batch and task options)
+   steps with the protocol's recipe (``protocol_recipe("pusht2")``: its network, batch and task options)
    by the real trainer on a collected pusht2 store, and evaluated on ``--budget-episodes``
    episodes; extrapolated to the protocol's 15 runs x the recipe's steps, its demonstrations
    and 15 x 100 episodes;
@@ -176,10 +176,11 @@ class Check:
         from sheafpolicy.evaluate.reproduce import ALL_METHODS
         from sheafpolicy.train.cli import train_run
         from sheafpolicy.train.config import load_config
-        from sheafpolicy.train.recipes import PROTOCOL_RECIPE, get_recipe
+        from sheafpolicy.train.recipes import get_recipe, protocol_recipe
 
-        recipe = get_recipe(PROTOCOL_RECIPE)
-        protocol = {**PROTOCOL, "recipe": PROTOCOL_RECIPE, "steps": recipe.steps, "demonstrations": recipe.demos}
+        name = protocol_recipe("pusht2")
+        recipe = get_recipe(name)
+        protocol = {**PROTOCOL, "recipe": name, "steps": recipe.steps, "demonstrations": recipe.demos}
         work = Path(tempfile.mkdtemp(prefix="gpu_check_"))
         t = time.perf_counter()
         collect("pusht2", 20, work / "data.zarr", workers=1, options={**recipe.env, "obs_mode": "state"})
@@ -194,7 +195,8 @@ class Check:
             train_run(config, work / method)
             train_s = time.perf_counter() - t
             t = time.perf_counter()
-            evaluate_checkpoint(work / method, episodes, workers=1, progress=False, device=str(self.device))
+            evaluate_checkpoint(work / method, episodes, workers=1, progress=False, env_overrides=recipe.eval_env,
+                                device=str(self.device))
             per_method[method] = {"s_per_step": train_s / steps, "s_per_episode": (time.perf_counter() - t) / episodes}
         mean = lambda key: sum(m[key] for m in per_method.values()) / len(per_method)  # noqa: E731
         runs_per_method = protocol["runs"] // len(ALL_METHODS)

@@ -8,7 +8,7 @@ import re
 import pytest
 
 from sheafpolicy.evaluate.reproduce import main as reproduce_main
-from sheafpolicy.train.recipes import PROTOCOL_RECIPE
+from sheafpolicy.train.recipes import protocol_recipe
 
 
 def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
@@ -21,7 +21,7 @@ def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
     assert set(first) == {"nddp", "latenttom_sl"} and set(first["nddp"]) == {"0", "1"}
     assert set(first["nddp"]["0"]["eval"]) == {"nominal", "asymmetric_friction"}
     text = (out / "results.md").read_text()
-    assert "## asymmetric_friction" in text and f"recipe {PROTOCOL_RECIPE}, " in text
+    assert "## asymmetric_friction" in text and f"recipe {protocol_recipe('pusht2')}, " in text
     # success pooled over both seeds' episodes, with its Wilson interval
     assert "success, all episodes (95% CI)" in text and re.search(r"\b[0-4]/4 \[\d+%, \d+%\]", text)
     for figure in ("training_curves.png", "success.png", "consensus_pca_nddp.png", "consensus_pca_latenttom_sl.png",
@@ -175,3 +175,16 @@ def test_a_recipes_eval_env_is_what_its_policies_are_evaluated_on(tmp_path):
     for condition in ("nominal", "asymmetric_friction"):
         env = json.loads((out / "cdp" / "seed_0" / "eval" / condition / "summary.json").read_text())["env"]
         assert env["goal_yaw_spread_deg"] == 0.0 and env["max_steps"] == 4, condition
+
+
+@pytest.mark.parametrize("task", ["pusht2", "pour2", "transport_n", "relay_n"])
+def test_each_task_protocol_recipe_builds_its_scene_for_collection_and_evaluation(task):
+    from sheafpolicy.envs import make
+    from sheafpolicy.train.recipes import get_recipe
+
+    recipe = get_recipe(protocol_recipe(task))
+    make(task, **recipe.env).close()  # a task refuses an option it does not have, in one line
+    make(task, **{**recipe.env, **recipe.eval_env}).close()
+    # pusht2's own: demonstrations turn the goal, evaluation keeps the task's starts
+    assert (recipe.env.get("goal_yaw_spread_deg", 0.0) > 0.0) == (task == "pusht2")
+    assert recipe.eval_env.get("goal_yaw_spread_deg", 0.0) == 0.0

@@ -2,8 +2,8 @@
 
 For every method (CDP, NDDP, NCDDP, LatentToM, LatentToM+SL) and seed: train on the same expert
 dataset with the same config (same backbone, data, steps), then evaluate on the same episode
-seeds. The config is a training recipe (``--recipe``, default
-:data:`~sheafpolicy.train.recipes.PROTOCOL_RECIPE`: its demonstrations, task options, steps and
+seeds. The config is a training recipe (``--recipe``, default the task's,
+:func:`~sheafpolicy.train.recipes.protocol_recipe`: its demonstrations, task options, steps and
 TrainConfig overrides), then ``--config``, then ``key=value`` overrides; ``--task-option`` sets
 options of the dataset's task (``n_arms=4``, ``con_view=local``), which evaluation keeps. ``pusht2`` is evaluated twice: nominal friction and the out-of-distribution asymmetric
 friction (trained on nominal data, as in the paper). ``--robustness`` adds fault sweeps
@@ -69,7 +69,7 @@ from sheafpolicy.policy.config import MESSAGE_METHODS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text
 from sheafpolicy.train.config import load_config, parse_overrides, read_config_file
 from sheafpolicy.train.device import check_device_name, resolve_device
-from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, fill_budget, get_recipe
+from sheafpolicy.train.recipes import RECIPES, fill_budget, get_recipe, protocol_recipe
 
 __all__ = ["ALL_METHODS", "ROBUSTNESS_METHODS", "SWEEPS", "main", "prepare_dataset", "reproduce", "sweeps_for"]
 
@@ -298,8 +298,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"default: {' '.join(ALL_METHODS)} (the paper's five); also ncddp_proj, the authors' NCDDP")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--episodes", type=int, default=50, help="evaluation episodes per seed and condition")
-    parser.add_argument("--recipe", default=PROTOCOL_RECIPE, choices=sorted(RECIPES),
-                        help=f"training recipe (sheafpolicy.train.recipes; default {PROTOCOL_RECIPE})")
+    parser.add_argument("--recipe", default=None, choices=sorted(RECIPES),
+                        help="training recipe (sheafpolicy.train.recipes; default the task's, protocol_recipe(task): "
+                             f"{protocol_recipe('pusht2')} for pusht2, {protocol_recipe('transport_n')} for the others)")
     parser.add_argument("--collect-episodes", type=int, default=None, help="default: the recipe's demonstrations")
     parser.add_argument("--steps", type=int, default=None, help="training steps per run (default: the recipe's)")
     parser.add_argument("--task-option", action="append", default=[], metavar="KEY=VALUE",

@@ -20,8 +20,8 @@ seeded episodes, and measured:
 Methods without a sheaf (``cdp``, ``nddp``) ignore the graph and the maps: one cell per ``N``.
 Like ``reproduce`` (whose run layout and keys it shares) it is resumable: a finished training,
 evaluation or measurement is skipped on a rerun, and one made with other settings is refused.
-The budget is ``--recipe`` (default the protocol's,
-:data:`~sheafpolicy.train.recipes.PROTOCOL_RECIPE`), its steps and demonstrations unless
+The budget is ``--recipe`` (default the task's protocol recipe,
+:func:`~sheafpolicy.train.recipes.protocol_recipe`), its steps and demonstrations unless
 ``--steps`` / ``--collect-episodes`` cut them, under ``--config`` if given; the output says which.
 Layout of ``--out``::
 
@@ -57,7 +57,7 @@ from sheafpolicy.graph import GRAPH_NAMES
 from sheafpolicy.policy.config import MAP_KINDS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint
 from sheafpolicy.train.config import load_config
-from sheafpolicy.train.recipes import PROTOCOL_RECIPE, RECIPES, fill_budget, get_recipe
+from sheafpolicy.train.recipes import RECIPES, fill_budget, get_recipe, protocol_recipe
 
 __all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "peak_rss_mb", "sweep"]
 
@@ -236,7 +236,7 @@ def _budget(args: argparse.Namespace) -> str:
     if args.config:
         return f"recipe {args.recipe} under the config in {args.config}"
     if (args.steps, args.collect_episodes) == (recipe.steps, recipe.demos):
-        return f"recipe {args.recipe} at its own budget" + (" (the protocol's)" if args.recipe == PROTOCOL_RECIPE else "")
+        return f"recipe {args.recipe} at its own budget" + (" (the protocol's)" if args.recipe == protocol_recipe(args.task) else "")
     return (f"recipe {args.recipe} cut to {args.steps} steps and {args.collect_episodes} demonstrations per N (its own: "
             f"{recipe.steps} and {recipe.demos}): a smaller budget than the recipe's, so read the success as a smoke point")
 
@@ -299,8 +299,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default="nddp,latenttom,latenttom_sl", help="comma-separated methods")
     parser.add_argument("--maps", default="identity", help=f"comma-separated restriction maps: {', '.join(MAP_KINDS)}")
     parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--recipe", default=PROTOCOL_RECIPE, choices=sorted(RECIPES),
-                        help=f"training recipe: network, lr, batch, task options (default {PROTOCOL_RECIPE})")
+    parser.add_argument("--recipe", default=None, choices=sorted(RECIPES),
+                        help="training recipe: network, lr, batch, task options (default the task's, protocol_recipe(task): "
+                             f"{protocol_recipe('transport_n')} for transport_n and relay_n)")
     parser.add_argument("--steps", type=int, default=None, help="training steps per run (default: the recipe's)")
     parser.add_argument("--collect-episodes", type=int, default=None, help="demonstrations per N (default: the recipe's)")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per run")

@@ -1,8 +1,8 @@
 """Named training recipes: how many demonstrations, which task options, how many steps and which
 :class:`~sheafpolicy.train.config.TrainConfig` overrides a comparison uses.
 
-``reproduce`` trains with :data:`PROTOCOL_RECIPE` unless told otherwise, ``demo`` with
-:data:`DEMO_RECIPE`, and ``benchmarks/learning_curve.py`` measures any of them (docs/training.md
+``reproduce`` and ``sweep`` train a task with :func:`protocol_recipe` unless told otherwise,
+``demo`` with :data:`DEMO_RECIPE`, and ``benchmarks/learning_curve.py`` measures any of them (docs/training.md
 says what each bought, with numbers).
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-__all__ = ["DEMO_RECIPE", "PROTOCOL_RECIPE", "RECIPES", "Recipe", "fill_budget", "get_recipe"]
+__all__ = ["DEMO_RECIPE", "RECIPES", "Recipe", "fill_budget", "get_recipe", "protocol_recipe"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,9 +116,14 @@ RECIPES: dict[str, Recipe] = {
     "mlp_h16_abs_demo": dataclasses.replace(_LONG, demos=300, steps=4000,
                                             train={**_LONG.train, "warmup_steps": 200}),
 }
-#: since 2026-12-17 (mlp_h16_abs_long before): the same, with windows that reach each episode's end
-#: (transport_n's CDP 0/50 -> 28/50 at 24000 steps; pusht2's within the noise; docs/training.md)
-PROTOCOL_RECIPE = "mlp_h16_abs_long_to_end"
+# the protocol's recipe of every task without its own: since 2026-12-17 (mlp_h16_abs_long before),
+# the same with windows that reach each episode's end (transport_n's CDP 0/50 -> 28/50 at 24000
+# steps; docs/training.md)
+_PROTOCOL_RECIPE = "mlp_h16_abs_long_to_end"
+# tasks with their own: pusht2 since 2026-12-18, the one recipe whose CDP reaches 90% there
+# (142/150 [90, 97] over three seeds, against 70/100 for _PROTOCOL_RECIPE); its demonstrations
+# turn the goal, a pusht2 option that another task refuses
+_TASK_PROTOCOL_RECIPES = {"pusht2": "unet_h16_abs_yawspread12"}
 DEMO_RECIPE = "mlp_h16_abs_demo"
 
 
@@ -129,9 +134,17 @@ def get_recipe(name: str) -> Recipe:
     return RECIPES[name]
 
 
+def protocol_recipe(task: str) -> str:
+    """The name of the recipe the protocol trains ``task`` with: the task's own where it has one,
+    else the recipe every other task shares."""
+    return _TASK_PROTOCOL_RECIPES.get(task, _PROTOCOL_RECIPE)
+
+
 def fill_budget(args: Any) -> Recipe:
-    """``args.recipe``'s recipe, with ``args.steps`` and ``args.collect_episodes`` (command-line
-    values, ``None`` when not given) set to the recipe's where not given."""
+    """``args.recipe``'s recipe (:func:`protocol_recipe` of ``args.task`` where ``None``), with
+    ``args.steps`` and ``args.collect_episodes`` (command-line values, ``None`` when not given) set
+    to the recipe's where not given."""
+    args.recipe = protocol_recipe(args.task) if args.recipe is None else args.recipe
     recipe = get_recipe(args.recipe)
     args.steps = recipe.steps if args.steps is None else args.steps
     args.collect_episodes = recipe.demos if args.collect_episodes is None else args.collect_episodes
