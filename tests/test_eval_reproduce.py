@@ -7,8 +7,9 @@ import re
 
 import pytest
 
+from sheafpolicy.envs import make
 from sheafpolicy.evaluate.reproduce import main as reproduce_main
-from sheafpolicy.train.recipes import protocol_recipe
+from sheafpolicy.train.recipes import get_recipe, protocol_recipe
 
 
 def test_reproduce_is_resumable_per_method_and_seed(tmp_path, capsys):
@@ -179,9 +180,6 @@ def test_a_recipes_eval_env_is_what_its_policies_are_evaluated_on(tmp_path):
 
 @pytest.mark.parametrize("task", ["pusht2", "pour2", "transport_n", "relay_n"])
 def test_each_task_protocol_recipe_builds_its_scene_for_collection_and_evaluation(task):
-    from sheafpolicy.envs import make
-    from sheafpolicy.train.recipes import get_recipe
-
     recipe = get_recipe(protocol_recipe(task))
     make(task, **recipe.env).close()  # a task refuses an option it does not have, in one line
     make(task, **{**recipe.env, **recipe.eval_env}).close()
