@@ -1,11 +1,12 @@
 """Success against training steps, per task, method and recipe: which recipe learns, and where each
 method's curve flattens. Writes ``benchmarks/results/learning_curve.json`` (a list of records
 ``{"task", "variant", "method", "recipe", "n_action_steps", "seed", "step", "success", "episodes", "ci95",
-"train_cpu_s"}``; a record without ``seed`` is seed 0) after every evaluation, ``docs/images/learning_curve_<task>.png`` and the task's table in
+"train_cpu_s"}``, plus ``"overrides"`` for an ablation; a record without ``seed`` is seed 0) after every evaluation, ``docs/images/learning_curve_<task>.png`` and the task's table in
 docs/training.md (between its ``learning-curve:<task>`` markers; ``--report`` only redraws both).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/learning_curve.py --task pusht2 --methods cdp nddp \\
-        --recipes mlp_h16 [--seeds 0 1 2] [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve]
+        --recipes mlp_h16 [--seeds 0 1 2] [--episodes 50] [--points 4] [--n-action-steps K] [--root runs/learning_curve] \
+        [--set policy.tom_weight=0 ...]
 
 Recipes are :data:`sheafpolicy.train.recipes.RECIPES` (demonstrations, task options, steps and
 TrainConfig overrides). Each (task, method, recipe, training seed) is one training with a checkpoint
@@ -13,7 +14,9 @@ at every ``steps / points``, evaluated in every variant of the task; ``latenttom
 its own: it is the ``latenttom`` run evaluated with sheaf-Laplacian consensus at inference (the two
 methods train identically); each checkpoint is evaluated on ``--episodes`` unseen starts (seeds
 555000..), executing ``--n-action-steps`` actions per plan (default: the recipe's; training does
-not depend on it, so one training serves every value). Everything is resumable: the datasets, the runs (their checkpoints) and the records.
+not depend on it, so one training serves every value). ``--set key=value`` trains an ablation: the
+recipe with those config overrides on top, in a run of its own, its records carrying them as
+``overrides`` and its curves labelled ``method [key=value]``. Everything is resumable: the datasets, the runs (their checkpoints) and the records.
 Training runs on one torch thread, so ``train_cpu_s`` is the CPU time of one core.
 """
 
@@ -83,14 +86,15 @@ def _episodes(path: Path) -> int:
     return ReplayBuffer.open(path).n_episodes
 
 
-def run_dir(root: Path, task: str, recipe_name: str, method: str, seed: int) -> Path:
+def run_dir(root: Path, task: str, recipe_name: str, method: str, seed: int, overrides: list[str] = ()) -> Path:
     """Where :func:`train` keeps the run of ``method`` (trained as, so ``latenttom`` for
-    ``latenttom_sl``) and ``seed``."""
-    return root / "runs" / task / recipe_name / (method if seed == 0 else f"{method}_seed{seed}")
+    ``latenttom_sl``), ``seed`` and the ablation's config ``overrides``."""
+    name = method if seed == 0 else f"{method}_seed{seed}"
+    return root / "runs" / task / recipe_name / "+".join([name, *overrides])
 
 
 def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Path, points: int,
-          seed: int) -> tuple[Path, float]:
+          seed: int, overrides: list[str] = ()) -> tuple[Path, float]:
     """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory
     (:func:`run_dir`) and CPU seconds."""
     from sheafpolicy.train.cli import train_run
@@ -98,12 +102,12 @@ def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Pa
     from sheafpolicy.train.config import load_config
 
     steps = recipe.steps
-    run = run_dir(root, task, recipe_name, method, seed)
+    run = run_dir(root, task, recipe_name, method, seed, overrides)
     every = steps // points
-    overrides = dict(recipe.train)
-    config = load_config(None, [], base=dict(task=task, method=method, data=str(data), steps=steps, seed=seed,
-                                              checkpoint_every=every, keep_checkpoints=points + 1, progress=True,
-                                              **overrides))
+    config = load_config(None, list(overrides),
+                         base=dict(task=task, method=method, data=str(data), steps=steps, seed=seed,
+                                   checkpoint_every=every, keep_checkpoints=points + 1, progress=True,
+                                   **recipe.train))
     cpu_file = run / "train_cpu_s.json"
     spent = json.loads(cpu_file.read_text())["seconds"] if cpu_file.exists() else 0.0
     done = [s for s, _ in list_checkpoints(run)] if run.exists() else []
@@ -128,6 +132,8 @@ def main() -> None:
     ap.add_argument("--root", type=Path, default=ROOT / "runs" / "learning_curve")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--n-action-steps", type=int, default=None, help="actions executed per plan (default: the recipe's)")
+    ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
+                    help="an ablation: train config overrides on top of the recipe, e.g. policy.tom_weight=0")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     import torch
@@ -144,20 +150,24 @@ def main() -> None:
         recipes = {} if args.report else {name: get_recipe(name) for name in args.recipes}
     except ValueError as exc:
         sys.exit(str(exc))
+    overrides = sorted(args.overrides)
     for recipe_name, recipe in recipes.items():
         data_options = {**recipe.env, **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
         data = dataset(args.root, args.task, data_options, recipe.demos, recipe.action_noise, args.workers)
         for seed, method in ((seed, method) for seed in args.seeds for method in args.methods):
             trained = "latenttom" if method == "latenttom_sl" else method
-            run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed)
+            try:
+                run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed, overrides)
+            except ValueError as exc:  # a bad --set
+                sys.exit(str(exc))
             for variant in args.variants or VARIANTS[args.task]:
                 overrides = {**recipe.eval_env, **VARIANTS[args.task][variant][1]}
                 for step, ckpt in list_checkpoints(run):
                     executed = args.n_action_steps or recipe.train["policy"]["n_action_steps"]
                     key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name,
-                               n_action_steps=executed, seed=seed, step=step)
-                    if any(all(r.get(k, 0 if k == "seed" else None) == v for k, v in key.items())
-                           and r["episodes"] == args.episodes for r in load_records()):
+                               n_action_steps=executed, seed=seed, step=step,
+                               **({"overrides": overrides} if overrides else {}))
+                    if any(_record_key(r) == key and r["episodes"] == args.episodes for r in load_records()):
                         continue
                     rows = evaluate_checkpoint(ckpt, args.episodes, workers=args.workers, progress=False,
                                                env_overrides=overrides, seed=EVAL_SEED, n_action_steps=executed,
@@ -166,15 +176,26 @@ def main() -> None:
                     add_record({**key, "success": wins / len(rows), "episodes": len(rows),
                                 "ci95": list(wilson_interval(wins, len(rows))),
                                 "train_cpu_s": cpu * step / recipe.steps})
-                    print(f"{args.task}/{variant} {method} {recipe_name} seed {seed} act {executed} step {step}: "
+                    print(f"{args.task}/{variant} {_label(key)} {recipe_name} seed {seed} act {executed} step {step}: "
                           f"{wins}/{len(rows)}",
                           flush=True)
     plot(load_records(), args.task)
     write_table(load_records(), args.task)
 
 
+def _record_key(r: dict) -> dict:
+    """What identifies the evaluation ``r`` records (a record without ``seed`` is seed 0's)."""
+    keys = ("task", "variant", "method", "recipe", "n_action_steps", "seed", "step", "overrides")
+    return {k: r.get(k, 0) if k == "seed" else r[k] for k in keys if k in r or k == "seed"}
+
+
+def _label(r: dict) -> str:
+    """``method``, or ``method [key=value, ...]`` for an ablation."""
+    return r["method"] + (f" [{', '.join(r['overrides'])}]" if r.get("overrides") else "")
+
+
 def _curve_key(r: dict) -> tuple:
-    return r["variant"], r["method"], r["recipe"], r["n_action_steps"], r.get("seed", 0)
+    return r["variant"], _label(r), r["recipe"], r["n_action_steps"], r.get("seed", 0)
 
 
 def _curves(records: list[dict], task: str) -> dict[tuple, list[dict]]:
