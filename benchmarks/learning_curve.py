@@ -150,27 +150,27 @@ def main() -> None:
         recipes = {} if args.report else {name: get_recipe(name) for name in args.recipes}
     except ValueError as exc:
         sys.exit(str(exc))
-    overrides = sorted(args.overrides)
+    ablation = sorted(args.overrides)
     for recipe_name, recipe in recipes.items():
         data_options = {**recipe.env, **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
         data = dataset(args.root, args.task, data_options, recipe.demos, recipe.action_noise, args.workers)
         for seed, method in ((seed, method) for seed in args.seeds for method in args.methods):
             trained = "latenttom" if method == "latenttom_sl" else method
             try:
-                run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed, overrides)
+                run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed, ablation)
             except ValueError as exc:  # a bad --set
                 sys.exit(str(exc))
             for variant in args.variants or VARIANTS[args.task]:
-                overrides = {**recipe.eval_env, **VARIANTS[args.task][variant][1]}
+                env_overrides = {**recipe.eval_env, **VARIANTS[args.task][variant][1]}
                 for step, ckpt in list_checkpoints(run):
                     executed = args.n_action_steps or recipe.train["policy"]["n_action_steps"]
                     key = dict(task=args.task, variant=variant, method=method, recipe=recipe_name,
                                n_action_steps=executed, seed=seed, step=step,
-                               **({"overrides": overrides} if overrides else {}))
+                               **({"overrides": ablation} if ablation else {}))
                     if any(_record_key(r) == key and r["episodes"] == args.episodes for r in load_records()):
                         continue
                     rows = evaluate_checkpoint(ckpt, args.episodes, workers=args.workers, progress=False,
-                                               env_overrides=overrides, seed=EVAL_SEED, n_action_steps=executed,
+                                               env_overrides=env_overrides, seed=EVAL_SEED, n_action_steps=executed,
                                                consensus_at_inference=method == "latenttom_sl")
                     wins = sum(bool(r["success"]) for r in rows)
                     add_record({**key, "success": wins / len(rows), "episodes": len(rows),
