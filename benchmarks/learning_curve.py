@@ -27,6 +27,7 @@ import json
 import os
 import resource
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from sheafpolicy.envs.pusht2 import ASYMMETRIC_FRICTION
@@ -86,7 +87,7 @@ def _episodes(path: Path) -> int:
     return ReplayBuffer.open(path).n_episodes
 
 
-def run_dir(root: Path, task: str, recipe_name: str, method: str, seed: int, overrides: list[str] = ()) -> Path:
+def run_dir(root: Path, task: str, recipe_name: str, method: str, seed: int, overrides: Sequence[str] = ()) -> Path:
     """Where :func:`train` keeps the run of ``method`` (trained as, so ``latenttom`` for
     ``latenttom_sl``), ``seed`` and the ablation's config ``overrides``."""
     name = method if seed == 0 else f"{method}_seed{seed}"
@@ -94,7 +95,7 @@ def run_dir(root: Path, task: str, recipe_name: str, method: str, seed: int, ove
 
 
 def train(root: Path, task: str, method: str, recipe_name: str, recipe, data: Path, points: int,
-          seed: int, overrides: list[str] = ()) -> tuple[Path, float]:
+          seed: int, overrides: Sequence[str] = ()) -> tuple[Path, float]:
     """Train (or resume) one run with a checkpoint every ``steps / points``; returns its directory
     (:func:`run_dir`) and CPU seconds."""
     from sheafpolicy.train.cli import train_run
@@ -141,25 +142,24 @@ def main() -> None:
     from sheafpolicy.envs.properties import wilson_interval
     from sheafpolicy.evaluate.evaluator import evaluate_checkpoint
     from sheafpolicy.train.checkpoint import list_checkpoints
+    from sheafpolicy.train.config import load_config
     from sheafpolicy.train.recipes import get_recipe
 
     torch.set_num_threads(1)
     if not args.recipes and not args.report:
         sys.exit("give --recipes (or --report)")
+    ablation = sorted(args.overrides)
     try:
         recipes = {} if args.report else {name: get_recipe(name) for name in args.recipes}
+        load_config(None, ablation)  # a bad --set, before any collection or training
     except ValueError as exc:
         sys.exit(str(exc))
-    ablation = sorted(args.overrides)
     for recipe_name, recipe in recipes.items():
         data_options = {**recipe.env, **VARIANTS[args.task][next(iter(VARIANTS[args.task]))][0]}
         data = dataset(args.root, args.task, data_options, recipe.demos, recipe.action_noise, args.workers)
         for seed, method in ((seed, method) for seed in args.seeds for method in args.methods):
             trained = "latenttom" if method == "latenttom_sl" else method
-            try:
-                run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed, ablation)
-            except ValueError as exc:  # a bad --set
-                sys.exit(str(exc))
+            run, cpu = train(args.root, args.task, trained, recipe_name, recipe, data, args.points, seed, ablation)
             for variant in args.variants or VARIANTS[args.task]:
                 env_overrides = {**recipe.eval_env, **VARIANTS[args.task][variant][1]}
                 for step, ckpt in list_checkpoints(run):
@@ -185,8 +185,8 @@ def main() -> None:
 
 def _record_key(r: dict) -> dict:
     """What identifies the evaluation ``r`` records (a record without ``seed`` is seed 0's)."""
-    keys = ("task", "variant", "method", "recipe", "n_action_steps", "seed", "step", "overrides")
-    return {k: r.get(k, 0) if k == "seed" else r[k] for k in keys if k in r or k == "seed"}
+    keys = ("task", "variant", "method", "recipe", "n_action_steps", "step", "overrides")
+    return {**{k: r[k] for k in keys if k in r}, "seed": r.get("seed", 0)}
 
 
 def _label(r: dict) -> str:
