@@ -1,12 +1,14 @@
 """Policy speed: training-step time and per-control-step inference latency.
 
-For N = 2, 4, 8 agents on a chain graph, low-dim and 96x96 image observations, the N agents'
-networks batched (one vmapped call) or looped; LatentToM vs NDDP at the same backbone
-(the default small config); inference with DDIM 10 and 16 steps at batch 1.
-Writes benchmarks/results/policy_speed.json and prints a markdown table.
+For N = 2, 4, 8 agents on a chain graph (``--graph``: any spec of ``sheafpolicy.parse_graph``),
+low-dim and 96x96 image observations (``--obs``), the N agents' networks batched (one vmapped call)
+or looped; LatentToM vs NDDP at the same backbone (the default small config); inference with DDIM
+10 and 16 steps at batch 1. Writes benchmarks/results/policy_speed.json after every case (an
+interrupted run keeps what finished) and prints a markdown table.
 
     .venv/bin/python benchmarks/policy_speed.py            # ~6 min on the shared 2-core CPU
     .venv/bin/python benchmarks/policy_speed.py --repeats 1 --agents 2 4   # quicker
+    .venv/bin/python benchmarks/policy_speed.py --obs lowdim --agents 16 --graph complete
     .venv/bin/python benchmarks/policy_speed.py --device cuda --precision bf16 [--compile]
 
 ``--device`` / ``--precision`` / ``--compile`` apply to every case of the main table (the training
@@ -33,26 +35,27 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
+from sheafpolicy.graph import parse_graph
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+from sheafpolicy.train.checkpoint import atomic_write_text
 from sheafpolicy.train.device import PRECISIONS, autocast, compile_stacks, grad_scaler, resolve_device
 
 RESULTS = Path(__file__).resolve().parent / "results" / "policy_speed.json"
 
 
-def make_config(method: str, n: int, image: bool, batched: bool, ddim_steps: int = 10) -> PolicyConfig:
+def make_config(method: str, n: int, image: bool, batched: bool, ddim_steps: int = 10, graph: str = "chain") -> PolicyConfig:
     agents = [f"arm{i}" for i in range(n)]
     shapes = {a: {"ego/eef": (7,), "con/state": (10,)} for a in agents}
     if image:
         for a in agents:
             shapes[a] = {"ego/eef": (7,), "ego/wrist_rgb": (96, 96, 3), "con/camera_rgb": (96, 96, 3)}
-    return PolicyConfig(method=method, agents=agents, edges=[[i, i + 1] for i in range(n - 1)], obs_shapes=shapes,
+    return PolicyConfig(method=method, agents=agents, edges=parse_graph(graph, n)[0].edges.T.tolist(), obs_shapes=shapes,
                         action_dims={a: 2 for a in agents}, horizon=16, n_obs_steps=2, n_action_steps=8,
                         batched_agents=batched, num_inference_steps=ddim_steps)
 
@@ -168,10 +171,7 @@ def head_comparison(repeats: int, out: Path, argv: list[str]) -> int:
                            "platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
                "config": "NDDP, 2 agents, horizon 8, U-Net (32, 64) vs mlp 256 x 3, train batch 32, inference batch 1, DDIM 10",
                "parameters": params, "repeats": repeats, "rows": rows, "command": "benchmarks/policy_speed.py " + " ".join(argv)}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, out)
+    write_results(out, payload)
     return 0
 
 
@@ -204,16 +204,21 @@ def inference_paths(repeats: int, out: Path, argv: list[str]) -> int:
                            "platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads()},
                "config": "latenttom_sl, low-dim, batch 1, DDIM 10, PolicyConfig defaults (small)", "repeats": repeats,
                "rows": rows, "command": "benchmarks/policy_speed.py " + " ".join(argv)}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, out)
+    write_results(out, payload)
     return 0
+
+
+def write_results(out: Path, payload: dict) -> None:
+    """``payload`` as JSON at ``out``, atomically (a reader never sees half a file)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out, json.dumps(payload, indent=1) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", type=int, nargs="+", default=[2, 4, 8])
+    parser.add_argument("--obs", nargs="+", choices=("lowdim", "image"), default=["lowdim", "image"])
+    parser.add_argument("--graph", default="chain", help="the agents' graph: complete, ring, chain, star, grid:RxC or an edge list")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--train-batch-lowdim", type=int, default=32)
     parser.add_argument("--train-batch-image", type=int, default=4)
@@ -233,18 +238,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.heads:
         return head_comparison(args.repeats, args.out or RESULTS.with_name("policy_speed_heads.json"), list(argv or sys.argv[1:]))
     args.out = args.out or RESULTS
+    for n in args.agents:  # a graph the family does not define at this N is refused before any timing
+        try:
+            parse_graph(args.graph, n)
+        except ValueError as exc:
+            parser.error(str(exc))
 
     cases = []
-    for obs in ("lowdim", "image"):
+    for obs in args.obs:
         for n in args.agents:
             for batched in (True, False):
                 for method in ("nddp", "latenttom"):
                     cases.append(("train", obs, n, batched, method, None))
                 for steps in (10, 16):
                     cases.append(("infer", obs, n, batched, "latenttom_sl", steps))
-    rows = []
+    machine = {**machine_facts(device), "threads": args.threads, "precision": args.precision, "compile": args.compile}
+    payload = {"machine": machine, "config": "PolicyConfig defaults (small)", "graph": args.graph, "rows": [],
+               "command": "benchmarks/policy_speed.py " + " ".join(argv or sys.argv[1:])}
+    rows = payload["rows"]
     for kind, obs, n, batched, method, steps in tqdm(cases, desc="policy_speed"):
-        cfg = make_config(method, n, obs == "image", batched, steps or 10)
+        cfg = make_config(method, n, obs == "image", batched, steps or 10, args.graph)
         policy = prepared_policy(cfg, device, args.compile, train=kind == "train")
         if kind == "train":
             b = args.train_batch_image if obs == "image" else args.train_batch_lowdim
@@ -254,14 +267,7 @@ def main(argv: list[str] | None = None) -> int:
             result = timed(infer_fn(policy, make_batch(cfg, 1, device)["obs"], args.precision), args.repeats, device)
         rows.append({"kind": kind, "obs": obs, "agents": n, "batched": batched, "method": method, "ddim_steps": steps,
                      "batch": b, **result})
-
-    machine = {**machine_facts(device), "threads": args.threads, "precision": args.precision, "compile": args.compile}
-    payload = {"machine": machine, "config": "PolicyConfig defaults (small)", "rows": rows,
-               "command": "benchmarks/policy_speed.py " + " ".join(argv or [])}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, args.out)
+        write_results(args.out, payload)  # after every case: a timeout or a kill keeps what finished
     print(table(rows))
     return 0
 
@@ -288,17 +294,18 @@ def table(rows: list[dict]) -> str:
     """Markdown tables of the best-of-``repeats`` times (the least disturbed by other jobs on a shared
     machine): training step (ms) and inference latency (ms), with the two target ratios."""
     agents = sorted({r["agents"] for r in rows})
+    observations = [o for o in ("lowdim", "image") if any(r["obs"] == o for r in rows)]
     lines = ["| obs | N | NDDP train (batched / looped) | LatentToM train (batched / looped) | LatentToM / NDDP (batched) |",
              "|---|---|---|---|---|"]
-    for obs in ("lowdim", "image"):
+    for obs in observations:
         for n in agents:
             t = {(m, bt): _lookup(rows, kind="train", obs=obs, agents=n, method=m, batched=bt) * 1e3
                  for m in ("nddp", "latenttom") for bt in (True, False)}
             lines.append(f"| {obs} | {n} | {t['nddp', True]:.0f} / {t['nddp', False]:.0f} ms | "
                          f"{t['latenttom', True]:.0f} / {t['latenttom', False]:.0f} ms | {t['latenttom', True] / t['nddp', True]:.2f}x |")
-    lines += ["", "| obs | N | DDIM 10 (batched / looped) | DDIM 16 (batched / looped) | vs N=2, DDIM 10 batched |",
+    lines += ["", f"| obs | N | DDIM 10 (batched / looped) | DDIM 16 (batched / looped) | vs N={agents[0]}, DDIM 10 batched |",
               "|---|---|---|---|---|"]
-    for obs in ("lowdim", "image"):
+    for obs in observations:
         base = _lookup(rows, kind="infer", obs=obs, agents=agents[0], batched=True, ddim_steps=10)
         for n in agents:
             t = {(s, bt): _lookup(rows, kind="infer", obs=obs, agents=n, batched=bt, ddim_steps=s) * 1e3
