@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from sheafpolicy.evaluate.sweep import cells, main as sweep_main
+from sheafpolicy.envs.properties import wilson_interval
+from sheafpolicy.evaluate.sweep import cells, main as sweep_main, write_figures
 
 
 def test_sheafless_methods_get_one_cell_per_n():
@@ -36,7 +37,9 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
             "--workers", "1", "--out", str(out), "batch_size=2", "warmup_steps=0", "progress=false",
             "policy.down_dims=8,16", "policy.num_inference_steps=2", "policy.sl_steps=2", "policy.n_action_steps=4"]
     assert sweep_main(argv) == 0
-    rows = {(r["method"], r["graph"]): r for r in json.loads((out / "results.json").read_text())["rows"]}
+    results = json.loads((out / "results.json").read_text())
+    assert results["task"] == "relay_n"
+    rows = {(r["method"], r["graph"]): r for r in results["rows"]}
     assert set(rows) == {("nddp", "-"), ("latenttom_sl", "chain"), ("latenttom_sl", "complete")}
     assert rows["nddp", "-"]["messages_per_step"] == 0
     # 2 rounds x 2E directed messages a call, over 4 control steps: E = 2 on a chain of 3, 3 on the complete graph
@@ -63,6 +66,19 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert sweep_main([*argv[:-1], "policy.n_action_steps=2"]) == 2  # another config in the same --out
     assert "holds a run with another config" in capsys.readouterr().err
+
+
+def test_figures_of_rows_joined_from_several_sweeps(tmp_path):
+    """A cell at one N only (no line to draw) still gets its point; the prefix names every figure."""
+    def row(n, method, graph, successes):
+        return {"n_arms": n, "method": method, "graph": graph, "maps": "identity", "successes": successes,
+                "episodes": 50, "success": successes / 50, "success_ci95": list(wilson_interval(successes, 50)),
+                "train_seconds": 10.0 * n, "latency_p50_ms": 5.0 * n, "messages_per_step": 0.0}
+    rows = [row(3, "nddp", "-", 35), row(4, "nddp", "-", 6), row(4, "latenttom", "complete", 19)]
+    figures = write_figures(tmp_path, "relay_n", rows, prefix="joined_")
+    assert sorted(f.name for f in figures) == ["joined_latency.png", "joined_messages.png", "joined_success.png",
+                                               "joined_training.png"]
+    assert all(f.parent == tmp_path and f.stat().st_size > 0 for f in figures)
 
 
 def test_the_example_sweep_uses_the_public_api_only():

@@ -59,7 +59,7 @@ from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity,
 from sheafpolicy.train.config import load_config
 from sheafpolicy.train.recipes import RECIPES, fill_budget, get_recipe, protocol_recipe
 
-__all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "peak_rss_mb", "sweep"]
+__all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "peak_rss_mb", "sweep", "write_figures"]
 
 #: methods with no sheaf: the graph and the maps do not change them, so they get one cell per N
 SHEAFLESS_METHODS = ("cdp", "nddp")
@@ -222,7 +222,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                                  **_measured(job, args.latency_calls)})
             rows.append(_cell_row(cell, per_seed))
             _write_results(out, args, rows)  # after every cell: an interrupted sweep keeps what finished
-    _write_figures(out, args, rows)
+    write_figures(out, args.task, rows)
     return rows
 
 
@@ -256,10 +256,14 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
              f"steps, {args.collect_episodes} demonstrations per N, recipe {args.recipe}", "", f"    {command}", "",
              f"Budget: {budget}.", "", "```", format_table(header, table), "```", ""]
     atomic_write_text(out / "results.md", "\n".join(lines))
-    atomic_write_text(out / "results.json", json.dumps({"command": command, "budget": budget, "rows": rows}, indent=1) + "\n")
+    atomic_write_text(out / "results.json", json.dumps({"command": command, "task": args.task, "budget": budget, "rows": rows}, indent=1) + "\n")
 
 
-def _write_figures(out: Path, args: argparse.Namespace, rows: list[dict]) -> list[Path]:
+def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> list[Path]:
+    """The sweep's figures in ``out``, one per quantity against N (``<prefix>success.png`` with Wilson 95%
+    error bars, ``latency.png``, ``training.png``, ``messages.png``), one line per method, graph and maps,
+    from ``rows`` as ``results.json`` holds them. On ``success.png`` the lines are shifted apart in N by a
+    little, so that overlapping intervals stay readable."""
     import matplotlib.pyplot as plt
 
     quantities = {"success": ("success", "success rate"), "latency": ("latency_p50_ms", "inference latency p50 (ms)"),
@@ -272,19 +276,22 @@ def _write_figures(out: Path, args: argparse.Namespace, rows: list[dict]) -> lis
     figures = []
     for name, (key, ylabel) in quantities.items():
         fig, ax = plt.subplots(figsize=(6, 4))
-        for label, points in lines.items():
-            pts = sorted((p["n_arms"], p[key]) for p in points if p[key] is not None)
-            if pts:
-                ax.plot(*zip(*pts), marker="o", label=label)
-        if name == "success":
-            for label, points in lines.items():
-                pts = sorted((p["n_arms"], *p["success_ci95"]) for p in points)
-                ax.fill_between([p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts], alpha=0.1)
+        for i, (label, points) in enumerate(lines.items()):
+            pts = sorted((p["n_arms"], p[key], *p["success_ci95"]) for p in points if p[key] is not None)
+            if not pts:
+                continue
+            n, value, lo, hi = (np.array(column, dtype=float) for column in zip(*pts))
+            if name == "success":
+                shift = 0.04 * (i - (len(lines) - 1) / 2)
+                ax.errorbar(n + shift, value, yerr=[value - lo, hi - value], marker="o", capsize=3, label=label)
+            else:
+                ax.plot(n, value, marker="o", label=label)
+        ax.set_xticks(sorted({r["n_arms"] for r in rows}))
         ax.set_xlabel("arms N")
         ax.set_ylabel(ylabel)
-        ax.set_title(f"{args.task}: {ylabel} against N")
+        ax.set_title(f"{task}: {ylabel} against N")
         ax.legend(fontsize=7)
-        figures.append(save_figure(fig, out / f"{name}.png"))
+        figures.append(save_figure(fig, out / f"{prefix}{name}.png"))
     return figures
 
 
