@@ -209,8 +209,7 @@ def inference_paths(repeats: int, out: Path, argv: list[str]) -> int:
 
 
 def write_results(out: Path, payload: dict) -> None:
-    """``payload`` as JSON at ``out``, atomically (a reader never sees half a file)."""
-    out.parent.mkdir(parents=True, exist_ok=True)
+    """``payload`` as JSON at ``out`` (parents created), atomically: a reader never sees half a file."""
     atomic_write_text(out, json.dumps(payload, indent=1) + "\n")
 
 

@@ -41,7 +41,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--prefix", default="", help="prefix of the figures' names (success.png -> <prefix>success.png)")
     args = parser.parse_args(argv)
     task, rows = joined_rows(args.results)
-    args.out.mkdir(parents=True, exist_ok=True)
     for figure in write_figures(args.out, task, rows, args.prefix):
         print(figure)
     return 0

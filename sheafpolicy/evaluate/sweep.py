@@ -260,9 +260,9 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
 
 
 def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> list[Path]:
-    """The sweep's figures in ``out``, one per quantity against N (``<prefix>success.png`` with Wilson 95%
-    error bars, ``latency.png``, ``training.png``, ``messages.png``), one line per method, graph and maps,
-    from ``rows`` as ``results.json`` holds them. On ``success.png`` the lines are shifted apart in N by a
+    """The sweep's figures in ``out``, one per quantity against N, each named ``<prefix><quantity>.png``
+    (``success`` with Wilson 95% error bars, ``latency``, ``training``, ``messages``), one line per method,
+    graph and maps, from ``rows`` as ``results.json`` holds them. On ``success.png`` the lines are shifted apart in N by a
     little, so that overlapping intervals stay readable."""
     import matplotlib.pyplot as plt
 
