@@ -154,7 +154,6 @@ class PushT2Env(MultiArmEnv):
             raise ValueError(f"pusht2 has exactly 2 arms, got n_arms={kwargs['n_arms']}")
         super().__init__(**kwargs)
         m = self.scene.model
-        self.t_body = m.body("tblock").id
         self.t_qadr = m.jnt_qposadr[m.joint("tblock").id]
         self.goal_mocap = m.body_mocapid[m.body("tgoal").id]
         self.t_grid = t_points()

@@ -78,7 +78,6 @@ class RelayEnv(MultiArmEnv):
         self.default_max_steps = int(40 + 13 * n_arms)
         super().__init__(n_arms=n_arms, max_steps=max_steps, **kwargs)
         m = self.scene.model
-        self.box_body = m.body("box").id
         self.box_qadr = m.jnt_qposadr[m.joint("box").id]
         self.welds = [m.equality(f"grasp{i}").id for i in range(n_arms)]
         self.l4 = [m.body(f"arm{i}/l4").id for i in range(n_arms)]

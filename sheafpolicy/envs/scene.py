@@ -216,14 +216,6 @@ class Scene:
         b = self.geom_arm[self.data.contact.geom2[:n]]
         return bool(np.any((a >= 0) & (b >= 0) & (a != b)))
 
-    def contacts_between(self, geoms_a: np.ndarray, geoms_b: np.ndarray) -> bool:
-        """Whether any geom of ``geoms_a`` touches any geom of ``geoms_b`` now."""
-        ga = np.isin(self.data.contact.geom1[: self.data.ncon], geoms_a)
-        gb = np.isin(self.data.contact.geom2[: self.data.ncon], geoms_b)
-        ga2 = np.isin(self.data.contact.geom2[: self.data.ncon], geoms_a)
-        gb2 = np.isin(self.data.contact.geom1[: self.data.ncon], geoms_b)
-        return bool(np.any((ga & gb) | (ga2 & gb2)))
-
     # -- rendering -------------------------------------------------------------------
     def render(self, camera: str, height: int, width: int) -> np.ndarray:
         """``uint8 [height, width, 3]`` image from camera ``camera``."""
