@@ -145,7 +145,7 @@ class Handover2Expert:
 
     def reset(self, env: Handover2Env) -> None:
         self.mode, self.handoff = self._draw_handoff(env)
-        _, expected = self._draw_handoff(env) if self.independent else (self.mode, self.handoff)
+        expected = self._draw_handoff(env)[1] if self.independent else self.handoff  # independent: the receiver's own draw
         self.expected = expected + [0.0, 2 * self.GRASP_AT, 0.0]  # where the receiver expects its half
         self.above = self.rng.uniform(0.06, 0.10)
         self.grasp_yaw = env.yaw_across(0, env.handle_yaw(), env.targets[0, 3])  # the hammer lies still
