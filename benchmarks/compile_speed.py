@@ -31,6 +31,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from reference_latency import SHAPES, our_policy  # noqa: E402
 
+from sheafpolicy.train.checkpoint import atomic_write_text  # noqa: E402
+
 RESULTS = Path(__file__).resolve().parent / "results" / "compile_speed.json"
 
 
@@ -118,10 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                "command": "benchmarks/compile_speed.py " + " ".join(sorted(parts))}
     previous = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     payload = {**previous, **payload, **results}  # a run of one part keeps the other's numbers
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=RESULTS.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, RESULTS)
+    atomic_write_text(RESULTS, json.dumps(payload, indent=1))
     return 0
 
 

@@ -19,7 +19,6 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import torch
 from sheafpolicy.envs import make
 from sheafpolicy.evaluate.rollout import run_episode, run_episodes
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results" / "eval_speed.json"
 
@@ -77,10 +77,7 @@ def main(argv: list[str] | None = None) -> int:
                          "lockstep": args.lockstep, "serial_episodes": args.serial_episodes},
                "command": "benchmarks/eval_speed.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                "rounds": rounds, "median_ratio": statistics.median(ratios)}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, args.out)
+    atomic_write_text(args.out, json.dumps(payload, indent=1))
     for env in envs:
         env.close()
     return 0

@@ -62,6 +62,7 @@ sys.path[:0] = [str(Path(__file__).resolve().parents[1]), str(Path(__file__).res
 from policy_speed import _synchronize, infer_fn, machine_facts, make_batch, prepared_policy, train_step_fn  # noqa: E402
 
 from sheafpolicy.policy import PolicyConfig  # noqa: E402
+from sheafpolicy.train.checkpoint import atomic_write_text  # noqa: E402
 from sheafpolicy.train.device import resolve_device  # noqa: E402
 
 RESULTS = (Path(os.environ["OUT"]) if os.environ.get("OUT") else Path(__file__).resolve().parent / "results") / "gpu_check.json"
@@ -119,11 +120,7 @@ class Check:
         self.save()
 
     def save(self) -> None:
-        out = self.args.out
-        out.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=out.parent, delete=False, suffix=".tmp") as f:
-            json.dump(self.payload, f, indent=1)
-        os.replace(f.name, out)
+        atomic_write_text(self.args.out, json.dumps(self.payload, indent=1))
 
     # -------------------------------------------------------------- the cases
     def alternating(self, calls: dict[str, Callable[[], None]]) -> dict[str, dict]:

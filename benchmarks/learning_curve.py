@@ -31,6 +31,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sheafpolicy.envs.pusht2 import ASYMMETRIC_FRICTION
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "learning_curve.json"
@@ -63,9 +64,7 @@ def add_record(record: dict, path: Path = RESULTS) -> list[dict]:
     path.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(path) + ".lock"):
         records = [*load_records(path), record]
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(records, indent=1))
-        os.replace(tmp, path)
+        atomic_write_text(path, json.dumps(records, indent=1))
     return records
 
 

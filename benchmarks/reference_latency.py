@@ -23,7 +23,6 @@ import os
 import platform
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +31,7 @@ import torch
 
 from sheafpolicy.nn.schedulers import make_noise_scheduler
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results" / "reference_latency.json"
 SHAPES = {a: {"ego/eef": (2,), "con/state": (8,)} for a in ("arm0", "arm1")}  # pusht2, obs_mode=state
@@ -148,10 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": "benchmarks/reference_latency.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         **summary,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=args.out.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, args.out)
+    atomic_write_text(args.out, json.dumps(payload, indent=1))
     for name in ("ours", "reference"):
         s = summary[name]
         print(f"{name:9s} {s['median_ms']:7.2f} ms (IQR {s['q25_ms']:.2f}-{s['q75_ms']:.2f})")

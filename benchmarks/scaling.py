@@ -27,9 +27,10 @@ import multiprocessing
 import os
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
+
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -85,13 +86,6 @@ def run_case(method: str, n: int, graph: str, obs: str, repeats: int, network: d
     return {"edges": len(edges), "parameters": sum(p.numel() for p in policy.parameters()),
             "train_step_ms": 1e3 * train_s, "infer_ms": 1e3 * infer_s,
             "peak_rss_mb": peak_rss_mb()}
-
-
-def _write(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, path)
 
 
 def _plot(payload: dict, path: Path) -> None:
@@ -166,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                     pool.terminate()
                     pool.join()
                 payload["cases"].append(case)
-                _write(out, payload)
+                atomic_write_text(out, json.dumps(payload, indent=1))
                 print(json.dumps(case), flush=True)
     _plot(payload, out.with_suffix(".png"))
     return 0

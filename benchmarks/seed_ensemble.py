@@ -26,11 +26,12 @@ import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import torch
+
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 RESULTS = Path(__file__).resolve().parent / "results" / "seed_ensemble.json"
 LAYOUTS = {  # name -> (processes, seeds per process, threads per process)
@@ -141,10 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = {"machine": {"description": f"{os.cpu_count()}-core CPU, no GPU (shared with other jobs)",
                            "platform": platform.platform(), "torch": torch.__version__},
                "command": "benchmarks/seed_ensemble.py " + " ".join(argv), "steps": args.steps, "layouts": summary}
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=RESULTS.parent, delete=False, suffix=".tmp") as f:
-        json.dump(payload, f, indent=1)
-    os.replace(f.name, RESULTS)
+    atomic_write_text(RESULTS, json.dumps(payload, indent=1))
     return 0
 
 

@@ -43,6 +43,7 @@ from tqdm import tqdm
 from sheafpolicy.graph import AgentGraph
 from sheafpolicy.sheaf import CellularSheaf
 from sheafpolicy.sheaf.operators import degree_blocks
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("matrix_free", "assembled_spmm", "assembled_gather", "nsd_spmm", "dense")
@@ -304,13 +305,6 @@ def markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES))
@@ -379,8 +373,8 @@ def main() -> None:
         "total_s": time.perf_counter() - started,
         "cases": cases,
     }
-    _write_atomic(args.json, json.dumps(report, indent=1) + "\n")
-    _write_atomic(args.markdown, markdown(report))
+    atomic_write_text(args.json, json.dumps(report, indent=1) + "\n")
+    atomic_write_text(args.markdown, markdown(report))
     print(markdown(report))
 
 

@@ -19,6 +19,7 @@ import mujoco
 import numpy as np
 
 from sheafpolicy.envs import Scene, SceneSpec, make, ring_bases
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 
 def physics_rate(n_arms: int, seconds: float = 1.0) -> float:
@@ -66,9 +67,7 @@ def main() -> None:
             result["env_steps_per_s"][f"{name}/{mode}"] = env_rate(task, mode, **opts)
             print(name, mode, round(result["env_steps_per_s"][f"{name}/{mode}"], 1), flush=True)
     out = Path(__file__).parent / "results" / "sim_speed.json"
-    tmp = out.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    os.replace(tmp, out)
+    atomic_write_text(out, json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from sheafpolicy.envs import properties as P
+from sheafpolicy.train.checkpoint import atomic_write_text
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "task_properties.json"
@@ -167,10 +168,7 @@ def main() -> None:
         measured = run()
         results["rows"][row_id] = dict(property=prop, target=target, measured=measured, met=bool(passes(measured)),
                                        seconds=time.perf_counter() - t0)
-        RESULTS.parent.mkdir(parents=True, exist_ok=True)
-        tmp = RESULTS.with_suffix(".tmp")
-        tmp.write_text(json.dumps(results, indent=1))
-        os.replace(tmp, RESULTS)
+        atomic_write_text(RESULTS, json.dumps(results, indent=1))
         print(f"{row_id}: {measured_text(measured)}  met={results['rows'][row_id]['met']}", flush=True)
     doc = DOC.read_text()
     if START in doc and END in doc:
