@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     payload = json.loads(out.read_text()) if out.is_file() else {}
     if payload.get("settings") != settings:
         payload = {"settings": settings, "obs": args.obs, "cases": []}
-    payload["machine"] = f"{platform.machine()}, {os.cpu_count()} cores (shared with other jobs), 1 torch thread, no GPU"
+    payload["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, 1 torch thread, no GPU"
     payload["command"] = "benchmarks/scaling.py " + " ".join(sys.argv[1:] if argv is None else argv)
     done = {(c["method"], c["agents"], c["graph"]) for c in payload["cases"]}
     context = multiprocessing.get_context("spawn")
@@ -147,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
             for method in args.methods:
                 if (method, n, graph) in done:
                     continue
-                case = {"method": method, "agents": n, "graph": graph}
+                # the machine's 1-minute load as the case starts: other jobs on the cores slow it
+                case = {"method": method, "agents": n, "graph": graph, "load_1min": round(os.getloadavg()[0], 2)}
                 pool = context.Pool(1)
                 try:
                     case.update(pool.apply_async(run_case, (method, n, graph, args.obs, args.repeats, network))
