@@ -2,16 +2,17 @@
 
     .venv/bin/python benchmarks/scaling.py [--agents 2 4 8 16 32 64] [--graphs chain ring complete star]
         [--obs lowdim|image] [--methods latenttom latenttom_sl] [--repeats 3] [--case-timeout 120]
-        [--recipe mlp_h16_abs_long_to_end]
+        [--recipe mlp_h16_abs_long_to_end] [--out benchmarks/results/scaling_lowdim_ring_star.json]
 
 LatentToM and LatentToM+SL with batched agents (one vmapped call for the N members), the default
 small network (U-Net heads, horizon 16) or with ``--recipe`` a training recipe's network (its
 ``policy`` section: the protocol's is a residual-MLP head), DDIM 10; a training step at batch 8 (low-dim) or 2 (96x96 images) and a
 ``predict_action`` at batch 1, best of ``--repeats`` after a warm-up. Each case runs in a fresh
 process under ``--case-timeout`` seconds, so its peak RSS is the case's and a case that runs too
-long is recorded as such and the rest go on. ``benchmarks/results/scaling_<obs>[_<recipe>].json`` is rewritten
-after every case (a kill keeps what finished; a rerun with the same settings skips them) and
-``scaling_<obs>.png`` plots the latency against N on log-log axes.
+long is recorded as such and the rest go on. ``--out`` (default
+``benchmarks/results/scaling_<obs>[_<recipe>].json``; another file keeps a later run's cases apart) is rewritten
+after every case (a kill keeps what finished; a rerun with the same settings skips them) and the
+``.png`` beside it plots the latency against N on log-log axes.
 
 Targets (issue 12): with batched agents, LatentToM+SL's inference latency at N = 16 <= 2x that at
 N = 2, and at N = 64 <= 8x. What grows super-linearly, by construction: a complete graph has
@@ -126,13 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--case-timeout", type=float, default=120.0)
     parser.add_argument("--recipe", default=None, help="time this training recipe's network (default: the small U-Net one)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="results file (default: benchmarks/results/scaling_<obs>[_<recipe>].json); the plot beside it")
     args = parser.parse_args(argv)
     network = {}
     if args.recipe is not None:
         from sheafpolicy.train.recipes import get_recipe
 
         network = dict(get_recipe(args.recipe).train.get("policy", {}))
-    out = RESULTS / f"scaling_{args.obs}{'_' + args.recipe if args.recipe else ''}.json"
+    out = args.out or RESULTS / f"scaling_{args.obs}{'_' + args.recipe if args.recipe else ''}.json"
     settings = {"obs": args.obs, "repeats": args.repeats, "case_timeout_s": args.case_timeout,
                 **({"recipe": args.recipe, "network": network} if args.recipe else {})}
     payload = json.loads(out.read_text()) if out.is_file() else {}
