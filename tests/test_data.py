@@ -1,5 +1,7 @@
 """Replay buffer, sequence sampler and ``collect`` (fast)."""
 
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -182,6 +184,29 @@ def test_collect_with_workers_matches_one_process(tmp_path):
     np.testing.assert_array_equal(one.episode_ends, two.episode_ends)
     for key in one.keys:
         np.testing.assert_array_equal(one.array(key), two.array(key))
+
+
+def test_collect_workers_take_the_default_sigterm(tmp_path, monkeypatch):
+    """``Pool.terminate()`` ends the workers with SIGTERM. Forked workers inherited their parent's
+    handler (``ray.init`` leaves one), and in ``make test`` once a worker outlived ``terminate()``
+    blocked on the pool's queue lock, hanging ``collect``; workers must run with SIGTERM's default."""
+    import sheafpolicy.data.collect as collect_module
+
+    original = collect_module.run_episode
+
+    def recording_run_episode(*args):
+        (tmp_path / f"worker_{os.getpid()}").write_text(str(signal.getsignal(signal.SIGTERM) == signal.SIG_DFL))
+        return original(*args)
+
+    monkeypatch.setattr(collect_module, "run_episode", recording_run_episode)
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: None)
+    try:
+        collect("pusht2", 2, tmp_path / "d.zarr", workers=2, progress=False, keep_failures=True,
+                options={"max_steps": 12})
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    reports = [f.read_text() for f in tmp_path.glob("worker_*")]
+    assert reports and set(reports) == {"True"}, reports
 
 
 # ---------------------------------------------------------------- nothing lost, nothing duplicated

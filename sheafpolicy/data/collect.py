@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -113,6 +114,13 @@ def run_episode(task: str, options: dict, seed: int, action_noise: float = 0.0) 
 
 def _run_star(args):
     return run_episode(*args)
+
+
+def _default_sigterm() -> None:
+    """Pool initializer: a forked worker inherits its parent's SIGTERM handler (``ray.init`` installs
+    one that does not end a worker blocked on the pool's queues), and ``Pool.terminate()`` relies on
+    SIGTERM killing the worker; the default disposition does."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def store_attrs(task: str, options: dict, seed: int, keep_failures: bool = False,
@@ -233,7 +241,7 @@ def _collect(task: str, episodes: int, out: Path, workers: int, seed: int | None
     stats, seeds, next_seed = attrs["expert"], list(attrs["episode_seeds"]), int(attrs["next_seed"])
     bar = tqdm(total=episodes, initial=min(buf.n_episodes, episodes), desc=f"collect {task}", disable=not progress)
     ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-    pool = ctx.Pool(workers) if workers > 1 else None
+    pool = ctx.Pool(workers, _default_sigterm) if workers > 1 else None
     try:
         while buf.n_episodes < episodes:
             batch = [(task, options, s, action_noise) for s in range(next_seed, next_seed + max(workers, episodes - buf.n_episodes))]
