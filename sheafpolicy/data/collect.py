@@ -118,8 +118,8 @@ def _run_star(args):
 
 def _default_sigterm() -> None:
     """Pool initializer: a forked worker inherits its parent's SIGTERM handler (``ray.init`` installs
-    one that does not end a worker blocked on the pool's queues), and ``Pool.terminate()`` relies on
-    SIGTERM killing the worker; the default disposition does."""
+    one, under which a worker blocked on the pool's queue lock was seen to outlive ``terminate()``);
+    ``Pool.terminate()`` relies on SIGTERM killing the worker, and the default disposition does."""
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
