@@ -22,6 +22,7 @@ def test_sheafless_methods_get_one_cell_per_n():
     (["--task-option", "n_arms=5"], "use --n-arms"),
     (["graph=ring"], "an override sets graph, which the sweep sets itself"),
     (["--seeds", "0"], "--seeds must be >= 1"),
+    (["--first-seed", "-1"], "--first-seed must be >= 0"),
 ])
 def test_bad_sweeps_are_refused_in_one_line(tmp_path, capsys, extra, message):
     assert sweep_main(["--task", "relay_n", "--out", str(tmp_path / "s"), *extra]) == 2
@@ -66,6 +67,22 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert sweep_main([*argv[:-1], "policy.n_action_steps=2"]) == 2  # another config in the same --out
     assert "holds a run with another config" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_first_seed_trains_the_later_seed_alone(tmp_path):
+    """``--first-seed 1 --seeds 1`` adds seed 1 to a sweep without training seed 0."""
+    out = tmp_path / "sweep"
+    assert sweep_main(["--task", "relay_n", "--n-arms", "3", "--methods", "nddp", "--first-seed", "1", "--seeds", "1",
+                       "--steps", "2", "--collect-episodes", "1", "--episodes", "1", "--latency-calls", "3",
+                       "--workers", "1", "--out", str(out), "batch_size=2", "warmup_steps=0", "progress=false",
+                       "policy.down_dims=8,16", "policy.num_inference_steps=2", "policy.n_action_steps=4"]) == 0
+    runs = sorted(p.name for p in (out / "n3" / "nddp").iterdir())
+    assert runs == ["seed_1"]
+    assert json.loads((out / "n3" / "nddp" / "seed_1" / "config.json").read_text())["seed"] == 1
+    results = json.loads((out / "results.json").read_text())
+    assert results["seeds"] == [1] and results["rows"][0]["seeds"] == 1
+    assert (out / "results.md").read_text().startswith("# sweep: relay_n, seed 1 x 1 episodes per cell")
 
 
 def test_figures_of_rows_joined_from_several_sweeps(tmp_path):

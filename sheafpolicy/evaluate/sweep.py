@@ -1,12 +1,14 @@
 """``sheafpolicy sweep``: success and cost against the number of arms, per method, graph and maps.
 
     sheafpolicy sweep --task relay_n --n-arms 3,4,6 --graph chain,complete --methods nddp,latenttom,latenttom_sl \\
-        --maps identity,orthogonal --seeds 2 [--steps 200 --collect-episodes 20 --episodes 20] [--out DIR] [key=value ...]
+        --maps identity,orthogonal --seeds 2 [--first-seed 0] [--steps 200 --collect-episodes 20 --episodes 20] \\
+        [--out DIR] [key=value ...]
 
 For every ``N``: one expert dataset (``data/n<N>.zarr``: the task's own scene and graph, with the
 ``--task-option`` s). For every cell ``(N, method, graph, maps)`` and seed: a run trained on that
 graph over the dataset's arms (``policy.restriction_maps`` = maps), evaluated on ``--episodes``
-seeded episodes, and measured:
+seeded episodes, and measured. The seeds are ``--first-seed`` .. ``--first-seed + --seeds - 1``, so
+that seeds can be added to a sweep, or split across machines, without training the others again:
 
 - success over seeds x episodes, with its Wilson 95% interval;
 - training: samples/s (the mean of ``metrics.csv``) and the seconds to the step budget;
@@ -202,7 +204,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
         for cell in (c for c in args.cells if c[0] == n):
             _, method, graph, maps = cell
             per_seed = []
-            for seed in range(args.seeds):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 own_dir = _run_dir(out, cell, seed)
                 trained_as = training_method(method, own_dir)
                 run_dir = _run_dir(out, (n, trained_as, graph, maps), seed)
@@ -252,11 +254,14 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
               _fmt(r["samples_per_s"], ".0f"), _fmt(r["train_seconds"], ".0f"),
               f"{_fmt(r['latency_p50_ms'])}/{_fmt(r['latency_p99_ms'])}", _fmt(r["peak_memory_mb"], ".0f"),
               _fmt(r["messages_per_step"], ".2f"), _fmt(r["bytes_per_step"], ".0f")] for r in rows]
-    lines = [f"# sweep: {args.task}, {args.seeds} seeds x {args.episodes} episodes per cell, {args.steps} training "
+    seeds = f"seed {args.first_seed}" if args.seeds == 1 else f"seeds {args.first_seed}..{args.first_seed + args.seeds - 1}"
+    lines = [f"# sweep: {args.task}, {seeds} x {args.episodes} episodes per cell, {args.steps} training "
              f"steps, {args.collect_episodes} demonstrations per N, recipe {args.recipe}", "", f"    {command}", "",
              f"Budget: {budget}.", "", "```", format_table(header, table), "```", ""]
     atomic_write_text(out / "results.md", "\n".join(lines))
-    atomic_write_text(out / "results.json", json.dumps({"command": command, "task": args.task, "budget": budget, "rows": rows}, indent=1) + "\n")
+    atomic_write_text(out / "results.json", json.dumps({"command": command, "task": args.task, "budget": budget,
+                                                           "seeds": list(range(args.first_seed, args.first_seed + args.seeds)),
+                                                           "rows": rows}, indent=1) + "\n")
 
 
 def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> list[Path]:
@@ -305,7 +310,9 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"comma-separated training graphs: {', '.join(GRAPH_NAMES)} (default chain,complete)")
     parser.add_argument("--methods", default="nddp,latenttom,latenttom_sl", help="comma-separated methods")
     parser.add_argument("--maps", default="identity", help=f"comma-separated restriction maps: {', '.join(MAP_KINDS)}")
-    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--seeds", type=int, default=2, help="seeds per cell (default 2)")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="the first seed (default 0): --first-seed 1 --seeds 1 trains and reports seed 1 alone")
     parser.add_argument("--recipe", default=None, choices=sorted(RECIPES),
                         help="training recipe: network, lr, batch, task options (default the task's, protocol_recipe(task): "
                              f"{protocol_recipe('transport_n')} for transport_n and relay_n)")
@@ -329,6 +336,8 @@ def main(argv: list[str] | None = None) -> int:
         for name in ("seeds", "steps", "collect_episodes", "episodes", "latency_calls"):
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+        if args.first_seed < 0:
+            raise ValueError("--first-seed must be >= 0")
         if any(o.partition("=")[0].strip() == "n_arms" for o in args.task_option):
             raise ValueError("--task-option n_arms=...: use --n-arms")
         for key in ("steps", "seed", "graph", "policy.restriction_maps"):
