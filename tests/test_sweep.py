@@ -7,7 +7,7 @@ import json
 import pytest
 
 from sheafpolicy.envs.properties import wilson_interval
-from sheafpolicy.evaluate.sweep import cells, main as sweep_main, write_figures
+from sheafpolicy.evaluate.sweep import cells, join_results, main as sweep_main, write_figures
 
 
 def test_sheafless_methods_get_one_cell_per_n():
@@ -108,3 +108,38 @@ def test_the_example_sweep_uses_the_public_api_only():
     modules = [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     assert "train_run" in names and "observation_batch" in names
     assert not [x for x in names + modules if any(part.startswith("_") and not part.startswith("__") for part in x.split("."))]
+
+
+def _payload(task, rows, seeds=None):
+    return {"task": task, "rows": rows, **({"seeds": seeds} if seeds is not None else {})}
+
+
+def _row(seeds, successes, episodes, latency):
+    return {"n_arms": 6, "method": "latenttom", "graph": "complete", "maps": "identity", "seeds": seeds,
+            "episodes": episodes, "successes": successes, "success": successes / episodes,
+            "success_ci95": list(wilson_interval(successes, episodes)), "latency_p50_ms": latency, "train_seconds": None}
+
+
+def test_join_results_pools_a_cell_over_disjoint_seeds():
+    """Seed 0 from one sweep, seed 1 from a ``--first-seed 1`` sweep: one row over both."""
+    task, rows = join_results([_payload("relay_n", [_row(1, 26, 50, 70.0)], seeds=[0]),
+                               _payload("relay_n", [_row(1, 7, 50, 80.0)], seeds=[1])])
+    assert task == "relay_n" and len(rows) == 1
+    row = rows[0]
+    assert (row["seeds"], row["successes"], row["episodes"], row["success"]) == (2, 33, 100, 0.33)
+    assert row["success_ci95"] == list(wilson_interval(33, 100)) and row["latency_p50_ms"] == 75.0
+    assert row["train_seconds"] is None
+
+
+def test_join_results_keeps_the_row_with_more_seeds_where_seeds_overlap():
+    """A file from before ``--first-seed`` (no ``seeds``: seeds 0 .. seeds - 1) holds seed 1 already."""
+    _, rows = join_results([_payload("relay_n", [_row(1, 7, 50, 80.0)], seeds=[1]),
+                            _payload("relay_n", [_row(2, 20, 100, 60.0)]),
+                            _payload("relay_n", [_row(1, 9, 50, 90.0)], seeds=[2])])
+    assert (rows[0]["seeds"], rows[0]["successes"], rows[0]["episodes"]) == (3, 29, 150)
+    assert rows[0]["latency_p50_ms"] == (2 * 60.0 + 90.0) / 3
+
+
+def test_join_results_refuses_two_tasks():
+    with pytest.raises(ValueError, match="2 tasks"):
+        join_results([_payload("relay_n", [_row(1, 1, 5, 1.0)]), _payload("transport_n", [_row(1, 1, 5, 1.0)])])

@@ -175,22 +175,57 @@ def _samples_per_s(run_dir: Path) -> float | None:
     return float(np.mean(rates)) if rates else None
 
 
-def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
-    """One cell's row: success pooled over seeds (Wilson interval), the other quantities' means over seeds."""
-    n, method, graph, maps = cell
-    episodes = sum(s["episodes"] for s in seeds)
-    successes = int(round(sum(s["success"] * s["episodes"] for s in seeds)))
-    lo, hi = wilson_interval(successes, episodes)
+MEASURED = ("samples_per_s", "train_seconds", "latency_p50_ms", "latency_p99_ms", "messages_per_step", "bytes_per_step",
+            "peak_memory_mb")
+
+
+def pool_rows(rows: list[dict]) -> dict[str, Any]:
+    """One cell's rows over disjoint seeds as one row: ``successes``, ``episodes`` and ``seeds``
+    summed, ``success = successes / episodes`` with its Wilson 95% interval, and each measured
+    quantity the mean over seeds (each row weighted by its ``seeds``; a quantity a row lacks is skipped)."""
+    seeds = sum(r["seeds"] for r in rows)
+    episodes = sum(r["episodes"] for r in rows)
+    successes = sum(r["successes"] for r in rows)
 
     def mean(key):
-        values = [s[key] for s in seeds if s.get(key) is not None]
-        return float(np.mean(values)) if values else None
+        known = [r for r in rows if r.get(key) is not None]
+        return float(np.average([r[key] for r in known], weights=[r["seeds"] for r in known])) if known else None
 
-    keys = ("samples_per_s", "train_seconds", "latency_p50_ms", "latency_p99_ms", "messages_per_step",
-            "bytes_per_step", "peak_memory_mb")
-    return {"n_arms": n, "method": method, "graph": graph, "maps": maps, "seeds": len(seeds), "episodes": episodes,
-            "successes": successes, "success": successes / episodes, "success_ci95": [lo, hi],
-            **{k: mean(k) for k in keys}}
+    return {**{k: rows[0][k] for k in ("n_arms", "method", "graph", "maps")}, "seeds": seeds, "episodes": episodes,
+            "successes": successes, "success": successes / episodes,
+            "success_ci95": list(wilson_interval(successes, episodes)), **{k: mean(k) for k in MEASURED}}
+
+
+def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
+    """One cell's row from its per-seed results (``episodes``, ``success`` rate, the measured quantities)."""
+    n, method, graph, maps = cell
+    return pool_rows([{"n_arms": n, "method": method, "graph": graph, "maps": maps, "seeds": 1, "episodes": s["episodes"],
+                       "successes": int(round(s["success"] * s["episodes"])), **{k: s.get(k) for k in MEASURED}}
+                      for s in seeds])
+
+
+def join_results(payloads: list[dict]) -> tuple[str, list[dict]]:
+    """The task and one row per cell of several sweeps' ``results.json`` payloads (sweeps run in pieces:
+    one N, one graph or one seed at a time). A cell's rows over disjoint seeds are pooled
+    (:func:`pool_rows`); of rows that share a seed, the one with more seeds is kept. A payload
+    without ``seeds`` is from before ``--first-seed``, so its seeds are ``0 .. seeds - 1``."""
+    tasks, found = set(), {}
+    for payload in payloads:
+        tasks.add(payload["task"])
+        for row in payload["rows"]:
+            held = frozenset(payload.get("seeds", range(row["seeds"])))
+            found.setdefault((row["n_arms"], row["method"], row["graph"], row["maps"]), []).append((held, row))
+    if len(tasks) != 1:
+        raise ValueError(f"the results hold sweeps of {len(tasks)} tasks ({', '.join(sorted(tasks))}); give one task's")
+    rows = []
+    for cell in sorted(found):
+        taken, kept = set(), []
+        for held, row in sorted(found[cell], key=lambda pair: -len(pair[0])):
+            if not taken & held:
+                taken |= held
+                kept.append(row)
+        rows.append(pool_rows(kept))
+    return tasks.pop(), rows
 
 
 def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
