@@ -239,7 +239,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
         for cell in (c for c in args.cells if c[0] == n):
             _, method, graph, maps = cell
             per_seed = []
-            for seed in range(args.first_seed, args.first_seed + args.seeds):
+            for seed in args.seed_range:
                 own_dir = _run_dir(out, cell, seed)
                 trained_as = training_method(method, own_dir)
                 run_dir = _run_dir(out, (n, trained_as, graph, maps), seed)
@@ -289,13 +289,13 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
               _fmt(r["samples_per_s"], ".0f"), _fmt(r["train_seconds"], ".0f"),
               f"{_fmt(r['latency_p50_ms'])}/{_fmt(r['latency_p99_ms'])}", _fmt(r["peak_memory_mb"], ".0f"),
               _fmt(r["messages_per_step"], ".2f"), _fmt(r["bytes_per_step"], ".0f")] for r in rows]
-    seeds = f"seed {args.first_seed}" if args.seeds == 1 else f"seeds {args.first_seed}..{args.first_seed + args.seeds - 1}"
+    seeds = f"seed {args.first_seed}" if args.seeds == 1 else f"seeds {args.first_seed}..{args.seed_range[-1]}"
     lines = [f"# sweep: {args.task}, {seeds} x {args.episodes} episodes per cell, {args.steps} training "
              f"steps, {args.collect_episodes} demonstrations per N, recipe {args.recipe}", "", f"    {command}", "",
              f"Budget: {budget}.", "", "```", format_table(header, table), "```", ""]
     atomic_write_text(out / "results.md", "\n".join(lines))
     atomic_write_text(out / "results.json", json.dumps({"command": command, "task": args.task, "budget": budget,
-                                                           "seeds": list(range(args.first_seed, args.first_seed + args.seeds)),
+                                                           "seeds": list(args.seed_range),
                                                            "rows": rows}, indent=1) + "\n")
 
 
@@ -373,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
         if args.first_seed < 0:
             raise ValueError("--first-seed must be >= 0")
+        args.seed_range = range(args.first_seed, args.first_seed + args.seeds)
         if any(o.partition("=")[0].strip() == "n_arms" for o in args.task_option):
             raise ValueError("--task-option n_arms=...: use --n-arms")
         for key in ("steps", "seed", "graph", "policy.restriction_maps"):
