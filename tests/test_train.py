@@ -11,7 +11,7 @@ from torch import nn
 
 from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
 from sheafpolicy.train import CheckpointError, TrainConfig, Trainer, load_checkpoint, load_config, save_checkpoint
-from sheafpolicy.train.checkpoint import latest_checkpoint
+from sheafpolicy.train.checkpoint import latest_checkpoint, list_checkpoints
 from sheafpolicy.train.metrics import read_metrics
 from sheafpolicy.train.sampler import StepBatchSampler
 from sheafpolicy.train.state import capture_rng_state, optimizer_from_payload, optimizer_to_payload, restore_rng_state
@@ -106,6 +106,21 @@ def test_resume_from_a_mid_interval_stop_replays_from_the_last_checkpoint(tmp_pa
     resumed = train(tmp_path / "split", config, resume=True)
     assert resumed == full[4:]
     assert [r["step"] for r in read_metrics(tmp_path / "split" / "metrics.csv")] == list(range(1, 9))
+
+
+def test_keep_every_keeps_the_multiples_beside_the_newest_and_may_change_on_resume(tmp_path):
+    def steps(run_dir):
+        return [step for step, _ in list_checkpoints(run_dir)]
+
+    train(tmp_path / "plain", tiny_config(checkpoint_every=2, keep_checkpoints=1))
+    assert steps(tmp_path / "plain") == [8]
+    train(tmp_path / "curve", tiny_config(checkpoint_every=2, keep_checkpoints=1, keep_every=4), stop_at=6)
+    assert steps(tmp_path / "curve") == [4, 6]
+    # a resumed run may change it (it changes no number); the rule then applies to every older checkpoint
+    train(tmp_path / "curve", tiny_config(checkpoint_every=2, keep_checkpoints=1, keep_every=3), resume=True)
+    assert steps(tmp_path / "curve") == [6, 8]
+    with pytest.raises(ValueError, match="keep_every must be >= 0"):
+        tiny_config(keep_every=-1)
 
 
 def test_fresh_run_refuses_a_directory_with_checkpoints(tmp_path):

@@ -10,7 +10,7 @@ episode means (``eval/success``, ``eval/pos_err``, ...) per evaluation. The eval
 start at :data:`PERIODIC_EVAL_SEED`, apart from ``sheafpolicy eval``'s, so watching them does not
 select on the final test episodes. ``--resume`` continues from the newest checkpoint with the
 saved config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every``,
-``keep_checkpoints``, ``eval_every`` and ``eval_episodes`` may change). Bad input exits with
+``keep_checkpoints``, ``keep_every``, ``eval_every`` and ``eval_episodes`` may change). Bad input exits with
 status 2 and one line naming the problem (so do a busy or unwritable ``--out``, a run already
 in ``--out`` and a non-finite loss). SIGINT / SIGTERM finish the step, write a checkpoint and
 exit with 130 / 143.

@@ -14,7 +14,7 @@ the run computes (docs/training.md).
 The run directory gets ``config.json`` (the full config), ``metrics.csv``, ``eval_metrics.csv``
 (with ``eval_every``) and ``checkpoints/step_*/``. ``--resume`` continues from the newest
 checkpoint with the saved config (only ``progress``, ``num_workers``, ``log_every``,
-``checkpoint_every``, ``keep_checkpoints``, ``eval_every`` and ``eval_episodes`` may change).
+``checkpoint_every``, ``keep_checkpoints``, ``keep_every``, ``eval_every`` and ``eval_episodes`` may change).
 """
 
 from __future__ import annotations

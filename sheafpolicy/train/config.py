@@ -106,6 +106,9 @@ class TrainConfig:
     eval_every: int = 0
     eval_episodes: int = 5
     keep_checkpoints: int = 2
+    # Checkpoints at multiples of ``keep_every`` steps are kept beside the newest ``keep_checkpoints``
+    # (a learning curve evaluates them afterwards); 0 = none.
+    keep_every: int = 0
     # Diffusion Policy's sampler lets a window run at most n_action_steps - 1 steps past an
     # episode's end, so an episode's last horizon - n_obs_steps - n_action_steps + 1 steps (the
     # final approach, where short episodes decide success) are never a window's current
@@ -139,7 +142,7 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints", "torch_threads", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"config: {name} must be >= 1, got {getattr(self, name)}")
-        for name in ("warmup_steps", "seed", "eval_every"):
+        for name in ("warmup_steps", "seed", "eval_every", "keep_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config: {name} must be >= 0, got {getattr(self, name)}")
         if self.num_workers is not None and self.num_workers < 0:

@@ -92,8 +92,8 @@ __all__ = ["RUN_FILES", "Trainer", "TrainingInterrupted", "config_changes", "see
 #: config keys a resumed run may change (they do not change the numbers it computes).
 #: ``device`` and ``compile`` change where and how, not what: the numbers agree to float rounding.
 RESUMABLE_CHANGES = frozenset(
-    {"progress", "num_workers", "log_every", "checkpoint_every", "keep_checkpoints", "eval_every", "eval_episodes",
-     "device", "compile"}
+    {"progress", "num_workers", "log_every", "checkpoint_every", "keep_checkpoints", "keep_every", "eval_every",
+     "eval_episodes", "device", "compile"}
 )
 #: what a run leaves in its directory; a fresh run refuses a directory holding any of them.
 RUN_FILES = ("config.json", "metrics.csv", "eval_metrics.csv", "checkpoints")
@@ -232,7 +232,8 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
 
     def save(self) -> Path:
-        """Write the checkpoint of the current step; keeps the newest ``keep_checkpoints``.
+        """Write the checkpoint of the current step; keeps the newest ``keep_checkpoints`` and those
+        at multiples of ``keep_every``.
 
         Distributed: every rank calls it (their RNG states are gathered), rank 0 writes."""
         path = checkpoint_dir(self.run_dir, self.step)
@@ -257,8 +258,10 @@ class Trainer:
             if self.ema is not None:
                 tensors["ema"] = self.ema.state_dict()
             save_checkpoint(path, tensors, state)
-            for _, old in list_checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
-                shutil.rmtree(old, ignore_errors=True)
+            every = self.config.keep_every
+            for step, old in list_checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
+                if not (every and step % every == 0):
+                    shutil.rmtree(old, ignore_errors=True)
         self.dist.barrier()
         return path
 
