@@ -2,14 +2,15 @@
 
     .venv/bin/python benchmarks/scaling.py [--agents 2 4 8 16 32 64] [--graphs chain ring complete star]
         [--obs lowdim|image] [--methods latenttom latenttom_sl] [--repeats 3] [--case-timeout 120]
-        [--recipe mlp_h16_abs_long_to_end] [--out benchmarks/results/scaling_lowdim_ring_star.json]
+        [--recipe mlp_h16_abs_long_to_end] [--threads 1] [--out benchmarks/results/scaling_lowdim_ring_star.json]
 
 LatentToM and LatentToM+SL with batched agents (one vmapped call for the N members), the default
 small network (U-Net heads, horizon 16) or with ``--recipe`` a training recipe's network (its
 ``policy`` section: the protocol's is a residual-MLP head), DDIM 10; a training step at batch 8 (low-dim) or 2 (96x96 images) and a
 ``predict_action`` at batch 1, best of ``--repeats`` after a warm-up. Each case runs in a fresh
 process under ``--case-timeout`` seconds, so its peak RSS is the case's and a case that runs too
-long is recorded as such and the rest go on. ``--out`` (default
+long is recorded as such and the rest go on. ``--threads`` torch threads per case (default 1, the
+trainings' setting; more lets the N members' batched matmuls share the cores). ``--out`` (default
 ``benchmarks/results/scaling_<obs>[_<recipe>].json``; another file keeps a later run's cases apart) is rewritten
 after every case (a kill keeps what finished; a rerun with the same settings skips them) and the
 ``.png`` beside it plots the latency against N on log-log axes.
@@ -36,7 +37,7 @@ from sheafpolicy.train.checkpoint import atomic_write_text
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def run_case(method: str, n: int, graph: str, obs: str, repeats: int, network: dict) -> dict:
+def run_case(method: str, n: int, graph: str, obs: str, repeats: int, network: dict, threads: int = 1) -> dict:
     """One case, in its own process: parameters, edges, training step, inference latency, peak RSS.
     ``network``: PolicyConfig fields over the small network's (a recipe's ``policy`` section)."""
     import torch
@@ -45,7 +46,7 @@ def run_case(method: str, n: int, graph: str, obs: str, repeats: int, network: d
     from sheafpolicy.graph import parse_graph
     from sheafpolicy.policy import LatentToMPolicy, PolicyConfig
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
     torch.manual_seed(0)
     agents = [f"arm{i}" for i in range(n)]
     shapes = {a: ({"ego/eef": (7,), "con/state": (10,)} if obs == "lowdim" else
@@ -111,7 +112,9 @@ def _plot(payload: dict, path: Path) -> None:
     ax.set_yscale("log")
     ax.set_xlabel("agents N")
     ax.set_ylabel("predict_action, batch 1 (ms)")
-    ax.set_title(f"inference latency against N ({payload['obs']}, {payload['settings'].get('recipe', 'small network')})")
+    threads = payload["settings"].get("threads", 1)
+    ax.set_title(f"inference latency against N ({payload['obs']}, {payload['settings'].get('recipe', 'small network')}, "
+                 f"{threads} thread{'s' if threads > 1 else ''})")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -126,10 +129,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--obs", default="lowdim", choices=("lowdim", "image"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--case-timeout", type=float, default=120.0)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per case (default 1)")
     parser.add_argument("--recipe", default=None, help="time this training recipe's network (default: the small U-Net one)")
     parser.add_argument("--out", type=Path, default=None,
                         help="results file (default: benchmarks/results/scaling_<obs>[_<recipe>].json); the plot beside it")
     args = parser.parse_args(argv)
+    if not 1 <= args.threads <= (os.cpu_count() or 1):
+        parser.error(f"--threads must be between 1 and the {os.cpu_count()} cores, got {args.threads}")
     network = {}
     if args.recipe is not None:
         from sheafpolicy.train.recipes import get_recipe
@@ -137,11 +143,12 @@ def main(argv: list[str] | None = None) -> int:
         network = dict(get_recipe(args.recipe).train.get("policy", {}))
     out = args.out or RESULTS / f"scaling_{args.obs}{'_' + args.recipe if args.recipe else ''}.json"
     settings = {"obs": args.obs, "repeats": args.repeats, "case_timeout_s": args.case_timeout,
+                **({"threads": args.threads} if args.threads != 1 else {}),
                 **({"recipe": args.recipe, "network": network} if args.recipe else {})}
     payload = json.loads(out.read_text()) if out.is_file() else {}
     if payload.get("settings") != settings:
         payload = {"settings": settings, "obs": args.obs, "cases": []}
-    payload["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, 1 torch thread, no GPU"
+    payload["machine"] = f"{platform.machine()}, {os.cpu_count()} cores, {args.threads} torch thread(s), no GPU"
     payload["command"] = "benchmarks/scaling.py " + " ".join(sys.argv[1:] if argv is None else argv)
     done = {(c["method"], c["agents"], c["graph"]) for c in payload["cases"]}
     context = multiprocessing.get_context("spawn")
@@ -154,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                 case = {"method": method, "agents": n, "graph": graph, "load_1min": round(os.getloadavg()[0], 2)}
                 pool = context.Pool(1)
                 try:
-                    case.update(pool.apply_async(run_case, (method, n, graph, args.obs, args.repeats, network))
+                    case.update(pool.apply_async(run_case, (method, n, graph, args.obs, args.repeats, network, args.threads))
                                 .get(args.case_timeout))
                 except multiprocessing.TimeoutError:
                     case["timeout_s"] = args.case_timeout
