@@ -9,8 +9,7 @@ at the end, ``eval_episodes`` seeded episodes of the EMA policy in the dataset's
 episode means (``eval/success``, ``eval/pos_err``, ...) per evaluation. The evaluation seeds
 start at :data:`PERIODIC_EVAL_SEED`, apart from ``sheafpolicy eval``'s, so watching them does not
 select on the final test episodes. ``--resume`` continues from the newest checkpoint with the
-saved config (only ``progress``, ``num_workers``, ``log_every``, ``checkpoint_every``,
-``keep_checkpoints``, ``keep_every``, ``eval_every`` and ``eval_episodes`` may change). Bad input exits with
+saved config (only the keys of ``sheafpolicy.train.trainer.RESUMABLE_CHANGES`` may change). Bad input exits with
 status 2 and one line naming the problem (so do a busy or unwritable ``--out``, a run already
 in ``--out`` and a non-finite loss). SIGINT / SIGTERM finish the step, write a checkpoint and
 exit with 130 / 143.

@@ -13,8 +13,8 @@ the run computes (docs/training.md).
 
 The run directory gets ``config.json`` (the full config), ``metrics.csv``, ``eval_metrics.csv``
 (with ``eval_every``) and ``checkpoints/step_*/``. ``--resume`` continues from the newest
-checkpoint with the saved config (only ``progress``, ``num_workers``, ``log_every``,
-``checkpoint_every``, ``keep_checkpoints``, ``keep_every``, ``eval_every`` and ``eval_episodes`` may change).
+checkpoint with the saved config (only the keys of ``sheafpolicy.train.trainer.RESUMABLE_CHANGES``
+may change: they change no number the run computes).
 """
 
 from __future__ import annotations
