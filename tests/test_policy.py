@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from sheafpolicy.policy import METHODS, LatentToMPolicy, PolicyConfig
+from sheafpolicy.policy import METHODS, AgentPolicy, LatentToMPolicy, PolicyConfig
 from sheafpolicy.policy import losses
 
 TINY = dict(
@@ -168,7 +168,6 @@ def test_agent_module_acts_like_the_joint_policy():
 def test_an_agent_rebuilt_from_the_config_holds_only_its_own_weights(method, overrides):
     """AgentPolicy.build lays out agent i's modules from the config alone; policy.agent(i)'s weights
     fill them exactly (strict), and the result acts, predicts and runs SL rounds like the original."""
-    from sheafpolicy.policy import AgentPolicy
 
     torch.manual_seed(0)
     n = overrides.pop("n")
@@ -216,6 +215,37 @@ def test_decentralized_confidence_weighted_rounds_equal_the_joint_exchange():
         state = [ag.consensus_step(state[i], {j: state[j] for j in ag.neighbours}, weights[i]) for i, ag in enumerate(agents)]
     for x, y in zip(direct, state):
         torch.testing.assert_close(x, y)
+
+
+def test_auto_sl_eta_converges_where_a_fixed_step_diverges():
+    """sl_eta="auto": the sheaf's stable_eta, on a complete graph with perturbed (learned) orthogonal maps
+    where a fixed step of 0.7 diverges; each exchange round lowers the disagreement energy, and agents
+    split off the policy carry the resolved number (an agent alone holds too little of the sheaf)."""
+    torch.manual_seed(0)
+    cfg = make_config("latenttom_sl", n=4, edges=[[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], sl_steps=1,
+                      sl_eta="auto", restriction_maps="orthogonal")
+    policy = LatentToMPolicy(cfg).eval()
+    for p in policy.sheaf.parameters():
+        p.data.normal_()
+    eta = policy.consensus_eta()
+    assert 0.7 >= 2.0 / policy.sheaf.lambda_max() > eta > 0  # 0.7 is unstable here, the auto step is not
+    with pytest.raises(ValueError, match="unstable"):
+        policy.sheaf.diffuse(policy.sheaf.pack([torch.randn(2, 8) for _ in range(4)]), 1, 0.7)
+    h = [torch.randn(2, 8) for _ in range(4)]
+    energies = []
+    for _ in range(20):
+        energies.append(float(policy.sheaf.energy(policy.sheaf.pack(h)).detach().sum()))
+        h = policy.exchange(h)
+    assert all(b < a for a, b in zip(energies, energies[1:])) and energies[-1] < 0.1 * energies[0]
+    agents = [policy.agent(i) for i in range(4)]
+    assert {ag.cfg.sl_eta for ag in agents} == {eta}
+    stepped = [ag.consensus_step(h[i], {j: h[j] for j in ag.neighbours}) for i, ag in enumerate(agents)]
+    for x, y in zip(policy.exchange(h), stepped):
+        torch.testing.assert_close(x, y)
+    with pytest.raises(ValueError, match="sl_eta='auto' needs the whole sheaf"):
+        AgentPolicy.build(cfg, 0).consensus_step(h[0], {1: h[1]})
+    with pytest.raises(ValueError, match="sl_eta must be a positive finite number or 'auto', got 'fast'"):
+        make_config("latenttom_sl", sl_eta="fast")
 
 
 def test_sl_with_many_steps_conditions_every_agent_on_the_average():

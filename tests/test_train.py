@@ -560,6 +560,9 @@ def test_an_unstable_sl_eta_is_refused_when_the_run_starts():
     with pytest.raises(ValueError, match=r"sl_eta=1 is unstable .* 2/lambda_max = 1 "):
         build_policy(config, meta)
     assert build_policy(config.replace(policy={**TOY_POLICY, "sl_eta": 0.9}), meta).cfg.sl_eta == 0.9
+    auto = load_config(None, ["method=latenttom_sl", "policy.sl_eta=auto"])
+    assert auto.policy["sl_eta"] == "auto"
+    assert 0 < build_policy(config.replace(policy={**TOY_POLICY, "sl_eta": "auto"}), meta).consensus_eta() < 1.0
 
 
 def test_yaml_duplicate_keys_are_refused_and_exponents_are_floats(tmp_path):

@@ -18,6 +18,7 @@ the other agents' networks is built), for ``load_state_dict`` of exported weight
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping
 
 import torch
@@ -68,7 +69,11 @@ class AgentPolicy(nn.Module):
 
     @classmethod
     def from_policy(cls, policy, i: int | str) -> "AgentPolicy":
+        """Agent ``i``'s copies; ``sl_eta="auto"`` is resolved to the whole sheaf's step here (an
+        agent holds only its own edges' maps, too little to find the step alone)."""
         cfg = policy.cfg
+        if cfg.sl_eta == "auto" and policy.sheaf is not None:
+            cfg = dataclasses.replace(cfg, sl_eta=policy.consensus_eta())
         index = cls._index(cfg, i)
         name = cfg.agents[index]
         keys = {k: k for k in policy.normalizer.keys if k.startswith(f"{name}/")}
@@ -169,6 +174,9 @@ class AgentPolicy(nn.Module):
         :meth:`consensus_weight` of the embedding before the first round (None: unweighted)."""
         if self.sheaf is None:
             raise ValueError(f"method {self.cfg.method!r} has no sheaf")
+        if self.cfg.sl_eta == "auto":
+            raise ValueError("sl_eta='auto' needs the whole sheaf: make the agent with LatentToMPolicy.agent(i), "
+                             "which resolves the step, or give sl_eta a number")
         by_index = {self.cfg.agents.index(k) if isinstance(k, str) else int(k): m for k, m in received.items()}
         return local_consensus_step(self.sheaf, self.index, h_con, by_index, self.cfg.sl_eta, weight)
 

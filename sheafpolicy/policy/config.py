@@ -102,7 +102,7 @@ class PolicyConfig:
     conf_weight: float = 0.5
     entropy_weight: float = 0.01  # lambda_ent
     # sheaf-Laplacian consensus at inference (latenttom_sl)
-    sl_eta: float = 0.1
+    sl_eta: float | str = 0.1  # the paper's step; "auto": the sheaf's stable_eta() (~1/lambda_max), for any graph
     sl_steps: int = 3
     sl_confidence_weighted: bool = False
     # run the N agents' networks as one vmapped call (False: a Python loop, the reference)
@@ -176,8 +176,8 @@ class PolicyConfig:
             raise ValueError(f"horizon {self.horizon} must be divisible by 2^(len(down_dims)-1) = {2 ** (len(self.down_dims) - 1)}")
         if not 0 < self.crop_fraction <= 1:
             raise ValueError(f"crop_fraction must be in (0, 1], got {self.crop_fraction}")
-        if self.sl_steps < 0 or self.sl_eta <= 0:
-            raise ValueError(f"need sl_steps >= 0 and sl_eta > 0, got {self.sl_steps}, {self.sl_eta}")
+        if self.sl_steps < 0:
+            raise ValueError(f"need sl_steps >= 0, got {self.sl_steps}")
         if self.num_inference_steps < 1 or self.num_inference_steps > self.num_train_timesteps:
             raise ValueError("num_inference_steps must be in [1, num_train_timesteps]")
 
@@ -223,7 +223,7 @@ _WEIGHTS = ("nc_weight", "tom_weight", "conf_weight", "entropy_weight")
 
 
 def _check_ranges(cfg: PolicyConfig) -> None:
-    """Every size a positive int, every weight finite and >= 0, ``sl_eta`` positive and finite:
+    """Every size a positive int, every weight finite and >= 0, ``sl_eta`` positive and finite or "auto":
     a ``ValueError`` naming the field instead of a torch error (or NaN weights) later."""
     def positive(name: str, value: Any) -> None:
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -253,7 +253,7 @@ def _check_ranges(cfg: PolicyConfig) -> None:
         value = getattr(cfg, name)
         if not (value >= 0 and math.isfinite(value)):
             raise ValueError(f"PolicyConfig: {name} must be a finite number >= 0, got {value}")
-    if not (cfg.sl_eta > 0 and math.isfinite(cfg.sl_eta)):
-        raise ValueError(f"PolicyConfig: sl_eta must be a positive finite number, got {cfg.sl_eta}")
+    if cfg.sl_eta != "auto" and (isinstance(cfg.sl_eta, (str, bool)) or not (cfg.sl_eta > 0 and math.isfinite(cfg.sl_eta))):
+        raise ValueError(f"PolicyConfig: sl_eta must be a positive finite number or 'auto', got {cfg.sl_eta!r}")
     if not (0 < cfg.crop_fraction <= 1):
         raise ValueError(f"PolicyConfig: crop_fraction must be in (0, 1], got {cfg.crop_fraction}")

@@ -383,15 +383,23 @@ class LatentToMPolicy(nn.Module):
         """Forget received consensus messages (call at the start of an episode)."""
         self._inbox.clear()
 
-    def exchange(self, h_con: Sequence[Tensor], message_hook: MessageHook | None = None) -> list[Tensor]:
-        r"""``sl_steps`` rounds of sheaf-Laplacian consensus :math:`h \leftarrow h - \eta\, w \odot L h`
-        (``w = 1 - c`` per agent when ``sl_confidence_weighted``, else 1); messages as in the module docstring."""
+    def consensus_eta(self) -> float:
+        r"""The SL step :math:`\eta`: ``cfg.sl_eta``, or for ``"auto"`` the sheaf's
+        :meth:`~sheafpolicy.sheaf.CellularSheaf.stable_eta` (:math:`\approx 1/\lambda_{\max}(L)`, below
+        :math:`2/\lambda_{\max}` on any graph and for learned maps; recomputed when the maps change)."""
         if self.sheaf is None:
             raise ValueError(f"method {self.cfg.method!r} has no sheaf to run consensus on")
+        return self.sheaf.stable_eta() if self.cfg.sl_eta == "auto" else self.cfg.sl_eta
+
+    def exchange(self, h_con: Sequence[Tensor], message_hook: MessageHook | None = None) -> list[Tensor]:
+        r"""``sl_steps`` rounds of sheaf-Laplacian consensus :math:`h \leftarrow h - \eta\, w \odot L h`
+        (``w = 1 - c`` per agent when ``sl_confidence_weighted``, else 1; :math:`\eta` from
+        :meth:`consensus_eta`); messages as in the module docstring."""
+        eta = self.consensus_eta()
         c = self.cfg
         weights = 1.0 - torch.sigmoid(self.confidence_logits(h_con)) if c.sl_confidence_weighted and self.uses_tom else None
         if message_hook is None:
-            x = self.sheaf.diffuse(self.sheaf.pack(list(h_con)), c.sl_steps, c.sl_eta, weights=weights)
+            x = self.sheaf.diffuse(self.sheaf.pack(list(h_con)), c.sl_steps, eta, weights=weights)
             return self.sheaf.unpack(x)
         h = list(h_con)
         pairs = self.pair_list
@@ -411,7 +419,7 @@ class LatentToMPolicy(nn.Module):
                 local_consensus_step(
                     self.sheaf, v, h[v],
                     {u: m for (u, t), m in self._inbox.items() if t == v and m.shape == h[u].shape},
-                    c.sl_eta, None if weights is None else weights[:, v],
+                    eta, None if weights is None else weights[:, v],
                 )
                 for v in range(c.num_agents)
             ]

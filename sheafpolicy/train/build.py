@@ -100,15 +100,16 @@ def resolve_config(config: TrainConfig, meta: dict[str, Any]) -> TrainConfig:
 def check_consensus_step(policy: LatentToMPolicy) -> None:
     r"""Refuse an ``sl_eta`` at which the policy's SL diffusion diverges: it needs
     :math:`0 < \eta < 2 / \lambda_{\max}(L)` for the sheaf at hand (checked when a run starts,
-    not first at evaluation)."""
+    not first at evaluation; learned maps may raise :math:`\lambda_{\max}` as they train, which
+    ``sl_eta="auto"`` follows)."""
     cfg = policy.cfg
-    if cfg.method != "latenttom_sl" or policy.sheaf is None:
+    if cfg.method != "latenttom_sl" or policy.sheaf is None or cfg.sl_eta == "auto":
         return
     lam = policy.sheaf.lambda_max()
     if lam > 0 and cfg.sl_eta >= 2.0 / lam:
         raise ValueError(
             f"policy.sl_eta={cfg.sl_eta:g} is unstable on this agent graph: SL diffusion converges only for "
-            f"0 < sl_eta < 2/lambda_max = {2.0 / lam:.4g} (lambda_max = {lam:.4g})"
+            f"0 < sl_eta < 2/lambda_max = {2.0 / lam:.4g} (lambda_max = {lam:.4g}); policy.sl_eta=auto picks a stable step"
         )
 
 
