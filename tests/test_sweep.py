@@ -7,7 +7,8 @@ import json
 import pytest
 
 from sheafpolicy.envs.properties import wilson_interval
-from sheafpolicy.evaluate.sweep import cells, join_results, main as sweep_main, write_figures
+from sheafpolicy.evaluate.sweep import cells, join_results, main as sweep_main, maps_overrides, write_figures
+from sheafpolicy.train.config import load_config
 
 
 def test_sheafless_methods_get_one_cell_per_n():
@@ -15,10 +16,21 @@ def test_sheafless_methods_get_one_cell_per_n():
     assert len(grid) == 2 * (1 + 4) and (3, "nddp", "-", "-") in grid and (4, "latenttom", "complete", "orthogonal") in grid
 
 
+def test_a_maps_entry_may_name_the_edge_stalk_dim():
+    """``orthogonal:8``: orthogonal maps onto 8-dimensional edge stalks, a run directory of its own."""
+    assert maps_overrides("identity") == ["policy.restriction_maps=identity"]
+    config = load_config(None, ["method=latenttom", *maps_overrides("orthogonal:8")])
+    assert config.policy == {"restriction_maps": "orthogonal", "edge_dim": 8}
+    grid = cells([8], ["latenttom"], ["chain"], ["orthogonal", "orthogonal:8"])
+    assert grid == [(8, "latenttom", "chain", "orthogonal"), (8, "latenttom", "chain", "orthogonal:8")]
+
+
 @pytest.mark.parametrize("extra, message", [
     (["--graph", "hexagon"], "--graph: 'hexagon' is not one of complete"),
     (["--methods", "nddp,tom"], "--methods: 'tom' is not one of"),
     (["--maps", "rotation"], "--maps: 'rotation' is not one of"),
+    (["--maps", "identity,orthogonal:0"], "--maps: 'orthogonal:0': the edge stalk dim after ':' must be a positive int"),
+    (["--maps", "orthogonal:8", "policy.edge_dim=4"], "an override sets policy.edge_dim, which the sweep sets itself"),
     (["--task-option", "n_arms=5"], "use --n-arms"),
     (["graph=ring"], "an override sets graph, which the sweep sets itself"),
     (["--seeds", "0"], "--seeds must be >= 1"),

@@ -6,7 +6,8 @@
 
 For every ``N``: one expert dataset (``data/n<N>.zarr``: the task's own scene and graph, with the
 ``--task-option`` s). For every cell ``(N, method, graph, maps)`` and seed: a run trained on that
-graph over the dataset's arms (``policy.restriction_maps`` = maps), evaluated on ``--episodes``
+graph over the dataset's arms (``policy.restriction_maps`` = maps; ``orthogonal:8`` also sets
+``policy.edge_dim=8``, maps onto 8-dimensional edge stalks), evaluated on ``--episodes``
 seeded episodes, and measured. The seeds are ``--first-seed`` .. ``--first-seed + --seeds - 1``, so
 that seeds can be added to a sweep, or split across machines, without training the others again:
 
@@ -61,7 +62,7 @@ from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity,
 from sheafpolicy.train.config import load_config
 from sheafpolicy.train.recipes import RECIPES, fill_budget, get_recipe, protocol_recipe
 
-__all__ = ["SHEAFLESS_METHODS", "cells", "main", "measure_inference", "peak_rss_mb", "sweep", "write_figures"]
+__all__ = ["SHEAFLESS_METHODS", "cells", "main", "maps_overrides", "measure_inference", "peak_rss_mb", "sweep", "write_figures"]
 
 #: methods with no sheaf: the graph and the maps do not change them, so they get one cell per N
 SHEAFLESS_METHODS = ("cdp", "nddp")
@@ -75,6 +76,17 @@ def _csv(text: str, kind=str, allowed: tuple | None = None, name: str = "") -> l
     if bad:
         raise ValueError(f"--{name}: {bad[0]!r} is not one of {', '.join(allowed)}")
     return values
+
+
+def maps_overrides(maps: str) -> list[str]:
+    """The run's overrides for a ``--maps`` entry: ``KIND`` or ``KIND:D`` (onto ``D``-dimensional edge
+    stalks), e.g. ``"orthogonal:8"`` -> ``["policy.restriction_maps=orthogonal", "policy.edge_dim=8"]``."""
+    kind, sep, dim = maps.partition(":")
+    if kind not in MAP_KINDS:
+        raise ValueError(f"--maps: {maps!r} is not one of {', '.join(MAP_KINDS)} (optionally :D, D the edge stalk dim)")
+    if sep and not (dim.isdigit() and int(dim) > 0):
+        raise ValueError(f"--maps: {maps!r}: the edge stalk dim after ':' must be a positive int")
+    return [f"policy.restriction_maps={kind}", *([f"policy.edge_dim={int(dim)}"] if sep else [])]
 
 
 def cells(n_arms: list[int], methods: list[str], graphs: list[str], maps: list[str]) -> list[tuple[int, str, str, str]]:
@@ -245,7 +257,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                 run_dir = _run_dir(out, (n, trained_as, graph, maps), seed)
                 overrides = [f"steps={args.steps}", f"seed={seed}", *args.overrides]
                 if graph != "-":
-                    overrides += [f"graph={graph}", f"policy.restriction_maps={maps}"]
+                    overrides += [f"graph={graph}", *maps_overrides(maps)]
                 base = {**get_recipe(args.recipe).train, "task": args.task, "method": trained_as, "data": str(data)}
                 config = load_config(args.config, overrides, base=base)
                 print(f"== N={n} {method} {graph} {maps} seed {seed}: train ({config.steps} steps) -> {run_dir}")
@@ -344,7 +356,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--graph", default="chain,complete",
                         help=f"comma-separated training graphs: {', '.join(GRAPH_NAMES)} (default chain,complete)")
     parser.add_argument("--methods", default="nddp,latenttom,latenttom_sl", help="comma-separated methods")
-    parser.add_argument("--maps", default="identity", help=f"comma-separated restriction maps: {', '.join(MAP_KINDS)}")
+    parser.add_argument("--maps", default="identity",
+                        help=f"comma-separated restriction maps: {', '.join(MAP_KINDS)}, each optionally :D "
+                             "(onto D-dimensional edge stalks, e.g. orthogonal:8)")
     parser.add_argument("--seeds", type=int, default=2, help="seeds per cell (default 2)")
     parser.add_argument("--first-seed", type=int, default=0,
                         help="the first seed (default 0): --first-seed 1 --seeds 1 trains and reports seed 1 alone")
@@ -376,7 +390,10 @@ def main(argv: list[str] | None = None) -> int:
         args.seed_range = range(args.first_seed, args.first_seed + args.seeds)
         if any(o.partition("=")[0].strip() == "n_arms" for o in args.task_option):
             raise ValueError("--task-option n_arms=...: use --n-arms")
-        for key in ("steps", "seed", "graph", "policy.restriction_maps"):
+        maps = _csv(args.maps, name="maps")
+        for m in maps:
+            maps_overrides(m)
+        for key in ("steps", "seed", "graph", "policy.restriction_maps", *(["policy.edge_dim"] if any(":" in m for m in maps) else [])):
             if any(o.partition("=")[0].strip() == key for o in args.overrides):
                 raise ValueError(f"an override sets {key}, which the sweep sets itself")
         args.n_arms = _csv(args.n_arms, int, name="n-arms")
@@ -384,8 +401,7 @@ def main(argv: list[str] | None = None) -> int:
         for g in graphs:
             if g not in GRAPH_NAMES and not g.startswith("grid:"):
                 raise ValueError(f"--graph: {g!r} is not one of {', '.join(GRAPH_NAMES)} or grid:RxC")
-        args.cells = cells(args.n_arms, _csv(args.methods, allowed=METHODS, name="methods"), graphs,
-                           _csv(args.maps, allowed=MAP_KINDS, name="maps"))
+        args.cells = cells(args.n_arms, _csv(args.methods, allowed=METHODS, name="methods"), graphs, maps)
         rows = sweep(args)
     except USER_ERRORS as exc:
         return report("sweep", exc)

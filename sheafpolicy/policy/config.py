@@ -15,6 +15,7 @@ from typing import Any
 
 from sheafpolicy.nn.normalizer import is_image_key
 from sheafpolicy.nn.schedulers import SCHEDULER_KINDS
+from sheafpolicy.sheaf.maps import MAP_KINDS
 
 __all__ = ["PolicyConfig", "METHODS", "CONSENSUS_METHODS", "MESSAGE_METHODS", "HEADS", "PRESETS"]
 
@@ -33,7 +34,6 @@ TOM_METHODS = ("latenttom", "latenttom_sl")
 #: the methods whose agents exchange messages at inference (sheaf-Laplacian consensus); the others
 #: act on their own observations alone, so message faults cannot touch them
 MESSAGE_METHODS = ("latenttom_sl",)
-MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
 #: learnable maps that L_nc can shrink to zero (docs/method.md, departure 6): refused for CONSENSUS_METHODS
 SHRINKABLE_MAPS = ("diagonal", "general")
 TOM_PREDICTORS = ("per_edge", "shared")
