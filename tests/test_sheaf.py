@@ -49,7 +49,7 @@ def test_lambda_max_is_kept_until_the_maps_change(monkeypatch):
     solves = []
     eigvalsh = torch.linalg.eigvalsh
     monkeypatch.setattr(torch.linalg, "eigvalsh", lambda a: solves.append(1) or eigvalsh(a))
-    first = sheaf.lambda_max()
+    first, first_eta = sheaf.lambda_max(), sheaf.stable_eta()
     for _ in range(3):
         sheaf.diffuse(torch.randn(5, 3), 2, eta=0.01)
     assert len(solves) == 1 and sheaf.lambda_max() == first
@@ -60,6 +60,7 @@ def test_lambda_max_is_kept_until_the_maps_change(monkeypatch):
     fresh.load_state_dict(sheaf.state_dict())
     assert sheaf.lambda_max() == pytest.approx(fresh.lambda_max()) and sheaf.lambda_max() != first
     assert len(solves) == 3
+    assert sheaf.stable_eta() == pytest.approx(fresh.stable_eta()) and sheaf.stable_eta() != first_eta  # kept, then followed
     state = {k: 2 * v for k, v in fresh.state_dict().items()}
     fresh.load_state_dict(state)  # load_state_dict copies in place: recomputed too
     assert fresh.lambda_max() == pytest.approx(4 * sheaf.lambda_max())

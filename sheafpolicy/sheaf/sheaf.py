@@ -62,7 +62,7 @@ class CellularSheaf(nn.Module):
         self.register_buffer("edges", graph.edges, persistent=False)
         self.maps: RestrictionMaps = make_maps(maps, self.layout, graph.edges, init=init)
         self.check_finite = check_finite
-        self._lambda_max_cache: tuple | None = None  # (key, value) of the last lambda_max
+        self._spectrum_cache: dict[str, tuple] = {}  # name -> (key, value) of the last lambda_max / stable_eta
 
     # ------------------------------------------------------------- builders
     @classmethod
@@ -241,11 +241,16 @@ class CellularSheaf(nn.Module):
         if self.num_edges == 0:
             return 0.0
         state = self._maps_state()
-        key = None if state is None else (state, iterations, tol)
-        if key is not None and self._lambda_max_cache is not None and self._lambda_max_cache[0] == key:
-            return self._lambda_max_cache[1]
-        value = self._compute_lambda_max(iterations, tol)
-        self._lambda_max_cache = (key, value)
+        return self._cached("lambda_max", None if state is None else (state, iterations, tol),
+                            lambda: self._compute_lambda_max(iterations, tol))
+
+    def _cached(self, name: str, key: tuple | None, compute) -> float:
+        """``compute()``, or its value from the last call under the same ``key`` (None: never cached)."""
+        hit = self._spectrum_cache.get(name)
+        if key is not None and hit is not None and hit[0] == key:
+            return hit[1]
+        value = compute()
+        self._spectrum_cache[name] = (key, value)
         return value
 
     def _compute_lambda_max(self, iterations: int, tol: float) -> float:
@@ -285,9 +290,13 @@ class CellularSheaf(nn.Module):
     def stable_eta(self) -> float:
         r"""A step that provably converges: :math:`2 / (\hat\lambda + \bar\lambda)` with
         :math:`\hat\lambda \le \lambda_{\max} \le \bar\lambda` (estimate and bound), so
-        :math:`\eta < 2 / \lambda_{\max}`; it is :math:`\approx 1/\lambda_{\max}` when both are tight."""
-        low, high = self.lambda_max(), self.lambda_max_bound()
-        return 1.0 if high <= 0 else 2.0 / (low + high)
+        :math:`\eta < 2 / \lambda_{\max}`; it is :math:`\approx 1/\lambda_{\max}` when both are tight.
+        Kept until the maps change, like :meth:`lambda_max` (``sl_eta="auto"`` asks on every SL call)."""
+        def compute() -> float:
+            low, high = self.lambda_max(), self.lambda_max_bound()
+            return 1.0 if high <= 0 else 2.0 / (low + high)
+
+        return self._cached("stable_eta", self._maps_state(), compute)
 
     # -------------------------------------------------------------- diffusion
     def diffuse(
