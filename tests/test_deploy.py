@@ -263,6 +263,15 @@ def test_a_latenttom_run_exported_with_sl_is_the_latenttom_sl_export(export2, tm
         assert load_agent(tmp_path / "sl" / agent)[1]["sl"] == load_agent(export2 / agent)[1]["sl"]
         ours, theirs = (load_file(d / agent / "weights.safetensors") for d in (tmp_path / "sl", export2))
         assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+    # --sl-eta: another SL step without retraining; "auto" is resolved to the whole sheaf's number
+    from sheafpolicy.train.build import load_policy
+
+    stable = load_policy(run, consensus_at_inference=True, sl_eta="auto")[0].consensus_eta()
+    for eta, expected in (("0.05", 0.05), ("auto", stable)):
+        assert main(["export", "--ckpt", str(run), "--out", str(tmp_path / eta), "--sl", "--sl-eta", eta]) == 0
+        assert read_deployment(tmp_path / eta)["source"]["sl_eta"] == (float(eta) if eta != "auto" else eta)
+        assert {load_agent(tmp_path / eta / agent)[1]["sl"]["eta"] for agent in AGENTS2} == {expected}
+    assert 0 < stable < 1  # two agents, identity maps: lambda_max = 2, so a stable step is below 2 / 2
 
 
 def test_export_and_agent_commands_refuse_bad_input_with_one_line(run2, export2, tmp_path, capsys):

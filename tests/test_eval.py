@@ -276,6 +276,41 @@ def test_a_latenttom_run_evaluated_with_sl_equals_a_latenttom_sl_run(tmp_path, c
     assert "--sl needs a run trained as one of" in capsys.readouterr().err
 
 
+def test_eval_sl_eta_replaces_a_step_the_graph_cannot_take(tmp_path, capsys):
+    """A latenttom run trained with an SL step beyond 2 / lambda_max (= 1 for two agents and identity
+    maps) is refused at ``--sl`` with the way out, and ``--sl-eta`` evaluates it without retraining."""
+    import json
+
+    from test_train import train_toy_run
+
+    from sheafpolicy.train.build import load_policy
+
+    run = tmp_path / "lt"
+    dataset = train_toy_run(run, "latenttom", policy={"sl_eta": 1.5}).dataset
+    assert _eval("--ckpt", str(run), "--sl") == 2
+    assert "policy.sl_eta=1.5 is unstable" in (err := capsys.readouterr().err) and "--sl-eta auto" in err
+    assert _eval("--ckpt", str(run), "--sl", "--sl-eta", "auto") == 0
+    summary = json.loads((run / "eval" / "nominal_1ep_sl_sl-eta-auto" / "summary.json").read_text())
+    assert summary["sl_eta"] == "auto" and summary["consensus_at_inference"] is True
+    assert _eval("--ckpt", str(run), "--sl", "--sl-eta", "0.2") == 0
+    assert (run / "eval" / "nominal_1ep_sl_sl-eta0.2" / "summary.json").is_file()
+    obs = {a: {k: v[None] for k, v in dataset[0]["obs"][a].items()} for a in AGENTS}
+    actions = []
+    for eta in (0.2, 0.9):
+        policy = load_policy(run, consensus_at_inference=True, sl_eta=eta)[0]
+        assert policy.cfg.sl_eta == eta
+        torch.manual_seed(0)
+        actions.append(torch.cat(list(policy.predict_action(obs).values()), dim=-1))
+    assert not torch.allclose(*actions)  # the step reaches the SL rounds
+    assert _eval("--ckpt", str(run), "--sl-eta", "0.2") == 2
+    assert "--sl-eta is the step of consensus at inference; it needs --sl" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="sl_eta must be a positive finite number or 'auto', got -1"):
+        load_policy(run, consensus_at_inference=True, sl_eta=-1.0)
+    with pytest.raises(SystemExit):
+        _eval("--ckpt", str(run), "--sl", "--sl-eta", "fast")
+    assert "--sl-eta: must be a number or 'auto', got 'fast'" in capsys.readouterr().err
+
+
 def test_consensus_embeddings_move_closer_after_sl(toy_run, tmp_path):
     from sheafpolicy.evaluate.embeddings import consensus_embeddings, plot_consensus_pca
     from sheafpolicy.evaluate.loading import load_run

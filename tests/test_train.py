@@ -333,11 +333,12 @@ TOY_POLICY = dict(horizon=HORIZON, n_action_steps=2, ego_dim=4, con_dim=4, encod
 
 
 def train_toy_run(run_dir: Path, method: str, steps: int = 3, **changes) -> Trainer:
-    """A run directory as `sheafpolicy train` leaves it, trained on synthetic pusht2-shaped data."""
+    """A run directory as `sheafpolicy train` leaves it, trained on synthetic pusht2-shaped data
+    (``changes["policy"]``: policy options over ``TOY_POLICY``)."""
     from sheafpolicy.train.build import build_policy
 
     dataset = SyntheticDataset()
-    config = tiny_config(steps=steps, method=method, policy=TOY_POLICY, **changes)
+    config = tiny_config(steps=steps, method=method, policy={**TOY_POLICY, **changes.pop("policy", {})}, **changes)
     policy = build_policy(config, dataset.meta())
     policy.fit_normalizer(dataset.normalizer_data())
     extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": dataset.meta()}

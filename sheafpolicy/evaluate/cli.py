@@ -6,7 +6,8 @@ Writes ``episodes.csv`` (one row per episode: metrics and outcome class), ``summ
 with ``--video``, MP4s to ``RUN_DIR/eval/<settings>/`` (or ``--out``), and prints a summary
 table. The folder name holds every setting that changes the numbers: the faults (or
 ``nominal``), the env options, the episode count, a non-default ``--seed``, ``--n-action-steps``,
-``--no-ema`` and ``--sl`` (a ``latenttom`` run evaluated as ``latenttom_sl``) (e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_act2_no-ema``; a ``--ckpt`` naming one
+``--no-ema``, ``--sl`` (a ``latenttom`` run evaluated as ``latenttom_sl``) and ``--sl-eta`` (SL's step, when it
+is not the run's ``policy.sl_eta``) (e.g. ``nominal_20ep``, ``arm0_freeze_20_15_50ep_seed7_act2_no-ema``; a ``--ckpt`` naming one
 checkpoint directory adds its name, e.g. ``nominal_20ep_step_00000500``); ``summary.json`` records them
 with the checkpoint and the weights (``ema`` or ``raw``) it evaluated. ``--out`` is checked
 before any episode runs: a file, an unwritable path or a folder holding an evaluation made with
@@ -34,7 +35,17 @@ from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity,
 from sheafpolicy.train.config import load_yaml
 from sheafpolicy.train.device import resolve_device
 
-__all__ = ["main", "summary_table"]
+__all__ = ["main", "parse_sl_eta", "summary_table"]
+
+
+def parse_sl_eta(text: str) -> float | str:
+    """``--sl-eta`` (eval, export): ``auto`` or a number (PolicyConfig checks that it is positive and finite)."""
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number or 'auto', got {text!r}") from None
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -57,6 +68,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--sl", action="store_true",
                         help="run a latenttom run as latenttom_sl: the same weights, plus sheaf-Laplacian consensus of "
                              "the consensus embeddings at inference (the two methods train identically)")
+    parser.add_argument("--sl-eta", default=None, type=parse_sl_eta,
+                        help="with --sl: SL's step, a number or 'auto' (the sheaf's stable step, ~1/lambda_max); "
+                             "default: the run's policy.sl_eta")
     parser.add_argument("--device", default="auto",
                         help="where the policy runs: auto (CUDA when present, else CPU), cpu, cuda, cuda:K or mps; "
                              "the simulator runs on the CPU")
@@ -118,6 +132,8 @@ def default_output(args: argparse.Namespace) -> Path:
         parts.append("no-ema")
     if args.sl:
         parts.append("sl")
+    if args.sl_eta is not None:
+        parts.append(f"sl-eta{args.sl_eta:g}" if isinstance(args.sl_eta, float) else f"sl-eta-{args.sl_eta}")
     if (ckpt / "manifest.json").is_file():
         parts.append(ckpt.name)
         ckpt = ckpt.parent.parent
@@ -169,6 +185,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
                              f"{n_obs} + 1), got {args.n_action_steps}")
     if args.sl and policy_config.get("method") not in TOM_METHODS:
         raise ValueError(f"--sl needs a run trained as one of {list(TOM_METHODS)}, got {policy_config.get('method')!r}")
+    if args.sl_eta is not None and not args.sl:
+        raise ValueError("--sl-eta is the step of consensus at inference; it needs --sl")
     if env_options and "dataset_meta" in state:  # a bad option (a graph over other arms, ...) fails before any episode
         make_env_for(state["dataset_meta"], **env_options).close()
     max_steps = {**state.get("dataset_meta", {}).get("options", {}), **env_options}.get("max_steps")
@@ -178,7 +196,8 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
     return {"faults": args.faults or "none", "env_options": env_options, "episodes": args.episodes, "seed": args.seed,
             "weights": "raw" if args.no_ema else "ema", **checkpoint_identity(checkpoint),
             **({} if args.n_action_steps is None else {"n_action_steps": args.n_action_steps}),
-            **({"consensus_at_inference": True} if args.sl else {})}
+            **({"consensus_at_inference": True} if args.sl else {}),
+            **({} if args.sl_eta is None else {"sl_eta": args.sl_eta})}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -197,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
             args.ckpt, args.episodes, faults_spec=args.faults, seed=args.seed, workers=args.workers,
             video_dir=out / "videos" if args.video else None, n_videos=args.videos, use_ema=not args.no_ema,
             env_overrides=env_options, lockstep=args.lockstep, device=args.device, n_action_steps=args.n_action_steps,
-            consensus_at_inference=args.sl,
+            consensus_at_inference=args.sl, sl_eta=args.sl_eta,
         )
         summary = summarize(rows)
         write_csv(rows, out / "episodes.csv")

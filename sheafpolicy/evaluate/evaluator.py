@@ -105,6 +105,8 @@ class EvalJob:
     n_action_steps: int | None = None
     #: run a ``latenttom`` checkpoint as ``latenttom_sl`` (:func:`~sheafpolicy.train.build.with_consensus_at_inference`)
     consensus_at_inference: bool = False
+    #: SL's step with ``consensus_at_inference``: a number or "auto" (None: the run's ``policy.sl_eta``)
+    sl_eta: float | str | None = None
 
     @classmethod
     def make(cls, checkpoint: str | Path, episodes: int, env_overrides: dict[str, Any] | None = None, **kwargs: Any) -> "EvalJob":
@@ -117,7 +119,7 @@ class EvalJob:
                    env_overrides=tuple(sorted((env_overrides or {}).items())), **kwargs)
 
 
-#: per process, loaded on first use: (checkpoint, use_ema, device, n_action_steps, consensus_at_inference) ->
+#: per process, loaded on first use: (checkpoint, use_ema, device, n_action_steps, consensus_at_inference, sl_eta) ->
 #: (policy, dataset meta), and
 #: (task and options, env_overrides) -> envs, shared by the checkpoints of one task.
 _POLICIES: dict[tuple, tuple[Any, dict]] = {}
@@ -126,10 +128,10 @@ _ENVS: dict[tuple, list[Any]] = {}
 
 def _loaded(job: EvalJob, n_envs: int = 1) -> tuple[Any, list[Any]]:
     """The job's policy and at least ``n_envs`` envs of its task (made on demand, kept)."""
-    key = (job.checkpoint, job.use_ema, job.device, job.n_action_steps, job.consensus_at_inference)
+    key = (job.checkpoint, job.use_ema, job.device, job.n_action_steps, job.consensus_at_inference, job.sl_eta)
     if key not in _POLICIES:
         policy, state = load_policy(job.checkpoint, use_ema=job.use_ema, device=job.device,
-                                    consensus_at_inference=job.consensus_at_inference)
+                                    consensus_at_inference=job.consensus_at_inference, sl_eta=job.sl_eta)
         if job.n_action_steps is not None:
             policy.cfg = dataclasses.replace(policy.cfg, n_action_steps=job.n_action_steps)
         _POLICIES[key] = (policy.eval(), state["dataset_meta"])

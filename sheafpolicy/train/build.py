@@ -109,20 +109,23 @@ def check_consensus_step(policy: LatentToMPolicy) -> None:
     if lam > 0 and cfg.sl_eta >= 2.0 / lam:
         raise ValueError(
             f"policy.sl_eta={cfg.sl_eta:g} is unstable on this agent graph: SL diffusion converges only for "
-            f"0 < sl_eta < 2/lambda_max = {2.0 / lam:.4g} (lambda_max = {lam:.4g}); policy.sl_eta=auto picks a stable step"
+            f"0 < sl_eta < 2/lambda_max = {2.0 / lam:.4g} (lambda_max = {lam:.4g}); policy.sl_eta=auto picks a stable step "
+            "(for a trained run: sheafpolicy eval --sl --sl-eta auto)"
         )
 
 
-def with_consensus_at_inference(policy: LatentToMPolicy) -> LatentToMPolicy:
+def with_consensus_at_inference(policy: LatentToMPolicy, sl_eta: float | str | None = None) -> LatentToMPolicy:
     r"""A trained ``latenttom`` policy run as ``latenttom_sl``, in place: the same weights, plus
     ``sl_steps`` rounds of sheaf-Laplacian consensus :math:`h \leftarrow h - \eta L h` of the consensus
     embeddings before sampling. The two methods train identically (SL acts only at inference), so one
-    training serves both. Other methods are refused: their weights were not trained with the ToM
-    and consensus losses that SL's embeddings rely on."""
+    training serves both, and ``sl_eta`` (a number or ``"auto"``; None keeps the run's) may differ from
+    the training's without retraining. Other methods are refused: their weights were not trained with
+    the ToM and consensus losses that SL's embeddings rely on."""
     if policy.cfg.method not in TOM_METHODS:
         raise ValueError(f"consensus at inference (latenttom_sl) needs a run trained as one of {list(TOM_METHODS)}, "
                          f"got {policy.cfg.method!r}")
-    policy.cfg = dataclasses.replace(policy.cfg, method="latenttom_sl")
+    # dataclasses.replace validates: a bad sl_eta is refused here, in PolicyConfig's words
+    policy.cfg = dataclasses.replace(policy.cfg, method="latenttom_sl", **({} if sl_eta is None else {"sl_eta": sl_eta}))
     check_consensus_step(policy)
     return policy
 
@@ -142,14 +145,15 @@ def missing_ema(directory: Path, state: dict[str, Any]) -> CheckpointError:
 
 
 def load_policy(path: str | Path, use_ema: bool = True, device: str | torch.device = "cpu",
-                consensus_at_inference: bool = False) -> tuple[LatentToMPolicy, dict[str, Any]]:
+                consensus_at_inference: bool = False, sl_eta: float | str | None = None) -> tuple[LatentToMPolicy, dict[str, Any]]:
     """Rebuild the policy of a run directory (newest checkpoint) or checkpoint directory.
 
     use_ema: load the EMA weights (what evaluation should use); a checkpoint without them is an
     error naming ``use_ema=False`` (``--no-ema``), never a silent fall-back to the raw weights.
     device: where the policy goes (a name of :func:`~sheafpolicy.train.device.resolve_device` or a
     ``torch.device``); the weights are read onto the CPU first, so any checkpoint loads on any device.
-    consensus_at_inference: a ``latenttom`` run loaded as ``latenttom_sl`` (:func:`with_consensus_at_inference`).
+    consensus_at_inference: a ``latenttom`` run loaded as ``latenttom_sl`` (:func:`with_consensus_at_inference`),
+    with SL step ``sl_eta`` (None: the run's ``policy.sl_eta``).
     Returns ``(policy in eval mode, checkpoint state)``.
     """
     directory = latest_checkpoint(path)
@@ -173,5 +177,7 @@ def load_policy(path: str | Path, use_ema: bool = True, device: str | torch.devi
     except RuntimeError as exc:
         raise CheckpointError(f"checkpoint {directory}: its weights do not fit its policy_config: {str(exc).splitlines()[0]}") from None
     if consensus_at_inference:
-        with_consensus_at_inference(policy)
+        with_consensus_at_inference(policy, sl_eta)
+    elif sl_eta is not None:
+        raise ValueError("sl_eta is the step of consensus at inference; it needs consensus_at_inference=True (--sl)")
     return policy.to(device if isinstance(device, torch.device) else resolve_device(device)).eval(), state
