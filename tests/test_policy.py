@@ -162,6 +162,7 @@ def test_agent_module_acts_like_the_joint_policy():
     ("latenttom_sl", dict(n=3, edges=[[0, 1], [1, 2], [0, 2]], restriction_maps="orthogonal", image=True)),
     ("latenttom_sl", dict(n=3, tom_predictor="shared", sl_confidence_weighted=True, raw_lowdim_to_head=True)),
     ("latenttom", dict(n=3, con_dim={"arm0": 6, "arm1": 8, "arm2": 5}, restriction_maps="orthogonal", edge_dim=4)),
+    ("latenttom_sl", dict(n=3, con_dim={"arm0": 6, "arm1": 8, "arm2": 5}, restriction_maps="projection", edge_dim=4)),
     ("ncddp", dict(n=2, head="mlp", mlp_width=16, mlp_blocks=1)),
     ("nddp", dict(n=2)),
 ])

@@ -84,6 +84,26 @@ def test_weighted_diffusion_converges_to_a_global_section():
     assert sheaf.energy(y).item() < 1e-6 * sheaf.energy(x).item()
 
 
+def test_projection_maps_are_the_orthogonal_maps_at_their_init_and_learn_nothing():
+    """F = [I_{d_e} 0]: an edge compares the first d_e coordinates of its two stalks."""
+    graph = AgentGraph.chain(3)
+    projection = CellularSheaf(graph, 4, 2, maps="projection")
+    assert list(projection.parameters()) == []
+    f_u, f_v = projection.restriction_maps()
+    assert torch.equal(f_u, torch.eye(2, 4).expand(2, 2, 4)) and torch.equal(f_v, f_u)
+    x = torch.randn(5, 3, 4)
+    assert torch.equal(projection.coboundary(x), x[:, graph.edges[1], :2] - x[:, graph.edges[0], :2])
+    orthogonal = CellularSheaf(graph, 4, 2, maps="orthogonal")  # init "identity": generators 0, exp(0) = I
+    assert torch.allclose(projection.laplacian(x), orthogonal.laplacian(x))
+    assert projection.cohomology()[0] == 3 * 4 - 2 * 2  # the last two coordinates of every node are free
+    square = CellularSheaf(AgentGraph.ring(4), 3, maps="projection")  # d_e = d: the identity maps' operators
+    y = torch.randn(2, 4, 3)
+    assert torch.allclose(square.laplacian(y), CellularSheaf(AgentGraph.ring(4), 3).laplacian(y))
+    hetero = CellularSheaf(graph, [2, 3, 4], [1, 2], maps="projection")
+    f_u, _ = hetero.restriction_maps()
+    assert torch.equal(f_u[0], torch.nn.functional.pad(torch.eye(1, 2), (0, 2, 0, 1)))  # [I_1 0] in the 1 x 2 block
+
+
 def test_heterogeneous_stalks_pack_and_unpack():
     sheaf = CellularSheaf(AgentGraph.chain(3), [2, 3, 4], [1, 2], maps="general", init="random")
     parts = [torch.randn(5, d) for d in (2, 3, 4)]
@@ -106,7 +126,8 @@ def test_uniform_pack_gives_node_major_cochains():
     "kwargs, message",
     [
         (dict(node_dim=[2, 3, 2]), "identity maps need"),
-        (dict(node_dim=2, edge_dim=3, maps="orthogonal"), "d_e <= d_u"),
+        (dict(node_dim=2, edge_dim=3, maps="orthogonal"), "orthogonal maps need d_e <= d_u"),
+        (dict(node_dim=[2, 3, 2], edge_dim=[2, 3, 1], maps="projection"), r"projection maps need d_e <= d_u, d_v; edge 1=\(0, 2\) has d_e=3"),
         (dict(node_dim=[2, 3]), "expected 3"),
         (dict(node_dim=0), "positive"),
         (dict(node_dim=2, maps="spline"), "unknown maps kind"),

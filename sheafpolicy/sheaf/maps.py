@@ -9,6 +9,9 @@ tensor (not a pair) lets the operators treat both ends in a single product.
 Kinds:
     - ``"identity"``: :math:`\mathcal{F}_{u \trianglelefteq e} = I` (needs ``d_u = d_e``).
     - ``"diagonal"``: a learnable diagonal (rectangular when ``d_e != d_u``).
+    - ``"projection"``: the fixed :math:`F = [I_{d_e}\ 0]`, the first ``d_e`` coordinates of
+      each node stalk (identity when ``d_e = d_u``; the orthogonal maps at their identity init,
+      frozen). Each edge agrees on a fixed subspace; nothing is learned.
     - ``"orthogonal"``: orthonormal rows, :math:`F F^\top = I_{d_e}` (a Stiefel point), as the
       first ``d_e`` rows of :math:`\exp(A - A^\top)`. Orthonormality holds by construction,
       so it survives any optimiser step, and ``L_nc`` cannot shrink the maps to zero.
@@ -25,7 +28,7 @@ from torch import Tensor, nn
 
 from sheafpolicy.sheaf.stalks import StalkLayout
 
-MAP_KINDS = ("identity", "diagonal", "orthogonal", "general")
+MAP_KINDS = ("identity", "projection", "diagonal", "orthogonal", "general")
 
 
 def diagonal_maps(weights: Tensor, edge_dim: int, node_dim: int) -> Tensor:
@@ -97,21 +100,41 @@ class DiagonalMaps(RestrictionMaps):
         return self.masked(diagonal_maps(self.weights, self.edge_dim, self.node_dim))
 
 
+def _require_narrow_edges(kind: str, layout: StalkLayout, edges: Tensor) -> None:
+    """Maps with orthonormal rows need ``d_e <= d_u, d_v`` on every edge: refuse the first that is wider."""
+    node_dims, edge_dims = torch.tensor(layout.node_dims), torch.tensor(layout.edge_dims, dtype=torch.long)
+    too_wide = (edge_dims > node_dims[edges].amin(dim=0)).nonzero().flatten() if edges.numel() else []
+    if not edges.numel() and layout.max_edge_dim > layout.max_node_dim:
+        raise ValueError(f"CellularSheaf: {kind} maps need d_e <= d_u; got edge_dim={layout.max_edge_dim} > {layout.max_node_dim}")
+    if len(too_wide):
+        e = int(too_wide[0])
+        u, v = edges[:, e].tolist()
+        raise ValueError(
+            f"CellularSheaf: {kind} maps need d_e <= d_u, d_v; edge {e}=({u}, {v}) has "
+            f"d_e={layout.edge_dims[e]}, d_u={layout.node_dims[u]}, d_v={layout.node_dims[v]}"
+        )
+
+
+class ProjectionMaps(RestrictionMaps):
+    """The fixed coordinate projections ``[2, E, D_e, D]``: ``F[:, e] = [I_{d_e} 0]`` (no parameters)."""
+
+    kind = "projection"
+
+    def __init__(self, layout: StalkLayout, edges: Tensor):
+        _require_narrow_edges(self.kind, layout, edges)
+        super().__init__(layout, edges)
+        eye = torch.eye(self.edge_dim, self.node_dim).expand(2, edges.shape[1], -1, -1)
+        self.register_buffer("fixed", self.masked(eye.clone()), persistent=False)  # rebuilt from the layout, never saved
+
+    def forward(self) -> Tensor:
+        return self.fixed
+
+
 class OrthogonalMaps(RestrictionMaps):
     kind = "orthogonal"
 
     def __init__(self, layout: StalkLayout, edges: Tensor, init: str = "identity"):
-        node_dims, edge_dims = torch.tensor(layout.node_dims), torch.tensor(layout.edge_dims, dtype=torch.long)
-        too_wide = (edge_dims > node_dims[edges].amin(dim=0)).nonzero().flatten() if edges.numel() else []
-        if not edges.numel() and layout.max_edge_dim > layout.max_node_dim:
-            raise ValueError(f"CellularSheaf: orthogonal maps need d_e <= d_u; got edge_dim={layout.max_edge_dim} > {layout.max_node_dim}")
-        if len(too_wide):
-            e = int(too_wide[0])
-            u, v = edges[:, e].tolist()
-            raise ValueError(
-                f"CellularSheaf: orthogonal maps need d_e <= d_u, d_v; edge {e}=({u}, {v}) has "
-                f"d_e={layout.edge_dims[e]}, d_u={layout.node_dims[u]}, d_v={layout.node_dims[v]}"
-            )
+        _require_narrow_edges(self.kind, layout, edges)
         super().__init__(layout, edges)
         generators = torch.zeros(2, edges.shape[1], self.node_dim, self.node_dim)
         if init == "random":
@@ -194,10 +217,11 @@ def make_maps(kind, layout: StalkLayout, edges: Tensor, init: str = "identity") 
     if init not in ("identity", "random"):
         raise ValueError(f"CellularSheaf: init must be 'identity' or 'random', got {init!r}")
     if isinstance(kind, str):
-        classes = {"identity": IdentityMaps, "diagonal": DiagonalMaps, "orthogonal": OrthogonalMaps, "general": GeneralMaps}
+        classes = {"identity": IdentityMaps, "projection": ProjectionMaps, "diagonal": DiagonalMaps,
+                   "orthogonal": OrthogonalMaps, "general": GeneralMaps}
         if kind not in classes:
             raise ValueError(f"CellularSheaf: unknown maps kind {kind!r}; expected one of {MAP_KINDS} or a pair of tensors")
-        if kind == "identity":
-            return IdentityMaps(layout, edges)
+        if kind in ("identity", "projection"):  # fixed: no init
+            return classes[kind](layout, edges)
         return classes[kind](layout, edges, init=init)
     return FixedMaps(layout, edges, kind)
