@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from sheafpolicy.data.errors import USER_ERRORS, report
-from sheafpolicy.evaluate.cli import parse_sl_eta
 from sheafpolicy.deploy.artifacts import DEPLOYMENT_JSON, FORMAT, write_agent
+from sheafpolicy.evaluate.cli import parse_sl_eta
 
 __all__ = ["export_agents", "main"]
 
