@@ -35,6 +35,7 @@ def test_a_maps_entry_may_name_the_edge_stalk_dim():
     (["graph=ring"], "an override sets graph, which the sweep sets itself"),
     (["--seeds", "0"], "--seeds must be >= 1"),
     (["--first-seed", "-1"], "--first-seed must be >= 0"),
+    (["--methods", "nddp,latenttom", "--sl-eta", "auto"], "--sl-eta is the step of consensus at inference; it needs latenttom_sl"),
 ])
 def test_bad_sweeps_are_refused_in_one_line(tmp_path, capsys, extra, message):
     assert sweep_main(["--task", "relay_n", "--out", str(tmp_path / "s"), *extra]) == 2
@@ -79,6 +80,28 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     capsys.readouterr()
     assert sweep_main([*argv[:-1], "policy.n_action_steps=2"]) == 2  # another config in the same --out
     assert "holds a run with another config" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sl_eta_replaces_a_step_the_graph_cannot_take(tmp_path, capsys):
+    """Runs whose own ``sl_eta`` diverges on their graph (5 > 2 / lambda_max = 2/3 on the identity chain of 3)
+    are refused in the latenttom_sl cell; ``--sl-eta auto`` evaluates and measures them at a stable step."""
+    out = tmp_path / "sweep"
+    argv = ["--task", "relay_n", "--n-arms", "3", "--graph", "chain", "--methods", "latenttom_sl", "--seeds", "1",
+            "--steps", "2", "--collect-episodes", "1", "--episodes", "1", "--latency-calls", "3", "--workers", "1",
+            "--out", str(out), "batch_size=2", "warmup_steps=0", "progress=false", "policy.down_dims=8,16",
+            "policy.num_inference_steps=2", "policy.sl_steps=2", "policy.n_action_steps=4", "policy.sl_eta=5"]
+    assert sweep_main(argv) == 2
+    assert "is unstable on this agent graph" in capsys.readouterr().err
+    assert sweep_main([*argv, "--sl-eta", "auto"]) == 0
+    own = out / "n3" / "latenttom_sl" / "chain_identity" / "seed_0"
+    assert json.loads((own / "eval" / "nominal" / "summary.json").read_text())["sl_eta"] == "auto"
+    assert json.loads((own / "inference.json").read_text())["sl_eta"] == "auto"
+    run = out / "n3" / "latenttom" / "chain_identity" / "seed_0"
+    assert json.loads((run / "config.json").read_text())["policy"]["sl_eta"] == 5  # the run keeps its own
+    capsys.readouterr()
+    assert sweep_main([*argv, "--sl-eta", "0.2"]) == 2  # the cached evaluation was made at another step
+    assert "holds an evaluation with other settings (sl_eta 'auto' -> 0.2)" in capsys.readouterr().err
 
 
 @pytest.mark.slow

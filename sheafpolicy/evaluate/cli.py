@@ -39,7 +39,7 @@ __all__ = ["main", "parse_sl_eta", "summary_table"]
 
 
 def parse_sl_eta(text: str) -> float | str:
-    """``--sl-eta`` (eval, export): ``auto`` or a number (PolicyConfig checks that it is positive and finite)."""
+    """``--sl-eta`` (eval, export, sweep): ``auto`` or a number (PolicyConfig checks that it is positive and finite)."""
     if text == "auto":
         return text
     try:

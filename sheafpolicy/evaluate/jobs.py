@@ -68,6 +68,8 @@ class RunJob:
     eval_dir: str | None = None
     #: evaluate a ``latenttom`` run as ``latenttom_sl`` (:func:`~sheafpolicy.train.build.with_consensus_at_inference`)
     consensus_at_inference: bool = False
+    #: SL's step with ``consensus_at_inference``: a number or "auto" (None: the run's ``policy.sl_eta``)
+    sl_eta: float | str | None = None
 
     @property
     def evaluations_dir(self) -> Path:
@@ -109,7 +111,8 @@ def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
     env = dict(evaluation.env_overrides)
     settings = {"episodes": evaluation.episodes, "faults": evaluation.faults or "none", "env": env, "seed": EVAL_SEED,
                 "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir)),
-                **({"consensus_at_inference": True} if job.consensus_at_inference else {})}
+                **({"consensus_at_inference": True} if job.consensus_at_inference else {}),
+                **({} if job.sl_eta is None else {"sl_eta": job.sl_eta})}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
         if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone
@@ -122,7 +125,7 @@ def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
             return summary
     rows = evaluate_checkpoint(run_dir, evaluation.episodes, faults_spec=evaluation.faults, workers=evaluation.workers,
                                env_overrides=env, device=job.config["device"],
-                               consensus_at_inference=job.consensus_at_inference)
+                               consensus_at_inference=job.consensus_at_inference, sl_eta=job.sl_eta)
     summary = {**settings, **summarize(rows)}
     write_csv(rows, out / "episodes.csv")
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2) + "\n")

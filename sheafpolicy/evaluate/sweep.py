@@ -2,7 +2,7 @@
 
     sheafpolicy sweep --task relay_n --n-arms 3,4,6 --graph chain,complete --methods nddp,latenttom,latenttom_sl \\
         --maps identity,orthogonal --seeds 2 [--first-seed 0] [--steps 200 --collect-episodes 20 --episodes 20] \\
-        [--out DIR] [key=value ...]
+        [--sl-eta auto] [--out DIR] [key=value ...]
 
 For every ``N``: one expert dataset (``data/n<N>.zarr``: the task's own scene and graph, with the
 ``--task-option`` s). For every cell ``(N, method, graph, maps)`` and seed: a run trained on that
@@ -19,6 +19,10 @@ that seeds can be added to a sweep, or split across machines, without training t
   peak allocation);
 - messages and bytes exchanged per control step at inference (LatentToM+SL's consensus rounds:
   ``sl_steps`` x 2E messages a call; NDDP and LatentToM exchange none).
+
+``--sl-eta auto|ETA`` sets SL's step in the ``latenttom_sl`` cells (evaluation and measurement), as
+``sheafpolicy eval --sl --sl-eta`` does: ``auto`` for graphs where the runs' own step diverges
+(a complete graph or a star past ~20 arms, or learned maps that raised ``lambda_max``).
 
 Methods without a sheaf (``cdp``, ``nddp``) ignore the graph and the maps: one cell per ``N``.
 Like ``reproduce`` (whose run layout and keys it shares) it is resumable: a finished training,
@@ -51,6 +55,7 @@ import numpy as np
 
 from sheafpolicy.data.errors import USER_ERRORS, report
 from sheafpolicy.envs.properties import wilson_interval
+from sheafpolicy.evaluate.cli import parse_sl_eta
 from sheafpolicy.evaluate.evaluator import EVAL_SEED
 from sheafpolicy.evaluate.plots import save_figure
 from sheafpolicy.evaluate.report import format_table
@@ -122,17 +127,18 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def measure_inference(run_dir: str, calls: int, consensus_at_inference: bool = False) -> dict[str, Any]:
+def measure_inference(run_dir: str, calls: int, consensus_at_inference: bool = False,
+                      sl_eta: float | str | None = None) -> dict[str, Any]:
     """Latency of ``calls`` batch-1 ``predict_action`` calls on the env's first observation (after two
     warm-up calls), the messages one call exchanges, and this process's peak memory.
-    ``consensus_at_inference``: a ``latenttom`` run measured as ``latenttom_sl``."""
+    ``consensus_at_inference``: a ``latenttom`` run measured as ``latenttom_sl``, with SL's step ``sl_eta``."""
     import torch
 
     from sheafpolicy.evaluate.loading import load_run
     from sheafpolicy.policy import observation_batch
 
     torch.set_num_threads(1)
-    policy, env, _ = load_run(run_dir, consensus_at_inference=consensus_at_inference)
+    policy, env, _ = load_run(run_dir, consensus_at_inference=consensus_at_inference, sl_eta=sl_eta)
     obs, _ = env.reset(seed=EVAL_SEED)
     cfg = policy.cfg
     batch = observation_batch([obs], cfg.n_obs_steps)
@@ -169,13 +175,14 @@ def _measured(job: RunJob, calls: int) -> dict[str, Any]:
     checkpoint and ``calls``)."""
     path = job.evaluations_dir.parent / "inference.json"
     key = {"calls": calls, **checkpoint_identity(latest_checkpoint(job.run_dir)),
-           **({"consensus_at_inference": True} if job.consensus_at_inference else {})}
+           **({"consensus_at_inference": True} if job.consensus_at_inference else {}),
+           **({} if job.sl_eta is None else {"sl_eta": job.sl_eta})}
     if path.is_file():
         cached = json.loads(path.read_text())
         if all(cached.get(k) == v for k, v in key.items()):
             return cached
     with multiprocessing.get_context("spawn").Pool(1) as pool:  # a fresh process: its peak memory is this run's
-        result = {**key, **pool.apply(measure_inference, (job.run_dir, calls, job.consensus_at_inference))}
+        result = {**key, **pool.apply(measure_inference, (job.run_dir, calls, job.consensus_at_inference, job.sl_eta))}
     atomic_write_text(path, json.dumps(result, indent=1) + "\n")
     return result
 
@@ -263,7 +270,8 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                 print(f"== N={n} {method} {graph} {maps} seed {seed}: train ({config.steps} steps) -> {run_dir}")
                 job = RunJob(method, seed, str(run_dir), config.to_dict(), (Evaluation(
                     "nominal", args.episodes, args.workers, env_overrides=tuple(sorted(get_recipe(args.recipe).eval_env.items()))),),
-                    eval_dir=str(own_dir / "eval"), consensus_at_inference=trained_as != method)
+                    eval_dir=str(own_dir / "eval"), consensus_at_inference=trained_as != method,
+                    sl_eta=args.sl_eta if method == "latenttom_sl" else None)
                 seconds = run_training(job)
                 summary = run_evaluation(job, job.evaluations[0])
                 per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],
@@ -368,6 +376,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None, help="training steps per run (default: the recipe's)")
     parser.add_argument("--collect-episodes", type=int, default=None, help="demonstrations per N (default: the recipe's)")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per run")
+    parser.add_argument("--sl-eta", default=None, type=parse_sl_eta,
+                        help="SL's step at inference in the latenttom_sl cells: a number, or auto (each run's stable step, "
+                             "~1/lambda_max of its graph and maps); default: each run's policy.sl_eta")
     parser.add_argument("--latency-calls", type=int, default=20, help="timed predict_action calls per run")
     parser.add_argument("--obs-mode", default="state", choices=("state", "rgb", "both"))
     parser.add_argument("--task-option", action="append", default=[], metavar="KEY=VALUE",
@@ -387,6 +398,9 @@ def main(argv: list[str] | None = None) -> int:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
         if args.first_seed < 0:
             raise ValueError("--first-seed must be >= 0")
+        methods = _csv(args.methods, allowed=METHODS, name="methods")
+        if args.sl_eta is not None and "latenttom_sl" not in methods:
+            raise ValueError("--sl-eta is the step of consensus at inference; it needs latenttom_sl in --methods")
         args.seed_range = range(args.first_seed, args.first_seed + args.seeds)
         if any(o.partition("=")[0].strip() == "n_arms" for o in args.task_option):
             raise ValueError("--task-option n_arms=...: use --n-arms")
@@ -401,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         for g in graphs:
             if g not in GRAPH_NAMES and not g.startswith("grid:"):
                 raise ValueError(f"--graph: {g!r} is not one of {', '.join(GRAPH_NAMES)} or grid:RxC")
-        args.cells = cells(args.n_arms, _csv(args.methods, allowed=METHODS, name="methods"), graphs, maps)
+        args.cells = cells(args.n_arms, methods, graphs, maps)
         rows = sweep(args)
     except USER_ERRORS as exc:
         return report("sweep", exc)
