@@ -102,6 +102,8 @@ def test_sl_eta_replaces_a_step_the_graph_cannot_take(tmp_path, capsys):
     capsys.readouterr()
     assert sweep_main([*argv, "--sl-eta", "0.2"]) == 2  # the cached evaluation was made at another step
     assert "holds an evaluation with other settings (sl_eta 'auto' -> 0.2)" in capsys.readouterr().err
+    assert sweep_main(argv) == 2  # nor is it read back as the run's own step
+    assert "holds an evaluation with other settings (sl_eta 'auto' -> None)" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -111,8 +111,8 @@ def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
     env = dict(evaluation.env_overrides)
     settings = {"episodes": evaluation.episodes, "faults": evaluation.faults or "none", "env": env, "seed": EVAL_SEED,
                 "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir)),
-                **({"consensus_at_inference": True} if job.consensus_at_inference else {}),
-                **({} if job.sl_eta is None else {"sl_eta": job.sl_eta})}
+                # sl_eta None too, so that a summary made at another step is refused, not read back as the run's own
+                **({"consensus_at_inference": True, "sl_eta": job.sl_eta} if job.consensus_at_inference else {})}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
         if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone

@@ -175,8 +175,7 @@ def _measured(job: RunJob, calls: int) -> dict[str, Any]:
     checkpoint and ``calls``)."""
     path = job.evaluations_dir.parent / "inference.json"
     key = {"calls": calls, **checkpoint_identity(latest_checkpoint(job.run_dir)),
-           **({"consensus_at_inference": True} if job.consensus_at_inference else {}),
-           **({} if job.sl_eta is None else {"sl_eta": job.sl_eta})}
+           **({"consensus_at_inference": True, "sl_eta": job.sl_eta} if job.consensus_at_inference else {})}
     if path.is_file():
         cached = json.loads(path.read_text())
         if all(cached.get(k) == v for k, v in key.items()):
