@@ -75,6 +75,13 @@ class RunJob:
     def evaluations_dir(self) -> Path:
         return Path(self.eval_dir) if self.eval_dir is not None else Path(self.run_dir) / "eval"
 
+    @property
+    def inference_settings(self) -> dict[str, Any]:
+        """How the job infers, as its cached results record it: empty for the run's own method, else
+        ``consensus_at_inference`` and ``sl_eta`` (None too, so that a result made at another step is refused,
+        not read back as the run's own)."""
+        return {"consensus_at_inference": True, "sl_eta": self.sl_eta} if self.consensus_at_inference else {}
+
 
 def run_training(job: RunJob) -> float | None:
     """Train (or resume, or skip) the job's run; the seconds its training took (None if unknown).
@@ -110,9 +117,7 @@ def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:
     run_dir, out = Path(job.run_dir), job.evaluations_dir / evaluation.name
     env = dict(evaluation.env_overrides)
     settings = {"episodes": evaluation.episodes, "faults": evaluation.faults or "none", "env": env, "seed": EVAL_SEED,
-                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir)),
-                # sl_eta None too, so that a summary made at another step is refused, not read back as the run's own
-                **({"consensus_at_inference": True, "sl_eta": job.sl_eta} if job.consensus_at_inference else {})}
+                "weights": "ema", **checkpoint_identity(latest_checkpoint(run_dir)), **job.inference_settings}
     if (out / "summary.json").is_file():
         summary = json.loads((out / "summary.json").read_text())
         if "manifest_sha256" not in summary:  # written before results were keyed: it cannot be checked, so it is redone

@@ -174,8 +174,7 @@ def _measured(job: RunJob, calls: int) -> dict[str, Any]:
     """The job's inference measurement (cached in ``inference.json`` beside its evaluations, keyed by its
     checkpoint and ``calls``)."""
     path = job.evaluations_dir.parent / "inference.json"
-    key = {"calls": calls, **checkpoint_identity(latest_checkpoint(job.run_dir)),
-           **({"consensus_at_inference": True, "sl_eta": job.sl_eta} if job.consensus_at_inference else {})}
+    key = {"calls": calls, **checkpoint_identity(latest_checkpoint(job.run_dir)), **job.inference_settings}
     if path.is_file():
         cached = json.loads(path.read_text())
         if all(cached.get(k) == v for k, v in key.items()):
