@@ -7,7 +7,7 @@ import json
 import pytest
 
 from sheafpolicy.envs.properties import wilson_interval
-from sheafpolicy.evaluate.sweep import cells, join_results, main as sweep_main, maps_overrides, write_figures
+from sheafpolicy.evaluate.sweep import cells, join_results, line_styles, main as sweep_main, maps_overrides, write_figures
 from sheafpolicy.train.config import load_config
 
 
@@ -133,6 +133,24 @@ def test_figures_of_rows_joined_from_several_sweeps(tmp_path):
     assert sorted(f.name for f in figures) == ["joined_latency.png", "joined_messages.png", "joined_success.png",
                                                "joined_training.png"]
     assert all(f.parent == tmp_path and f.stat().st_size > 0 for f in figures)
+
+
+def test_figure_lines_past_ten_look_different():
+    """Thirteen lines (the relay's joined sweeps): no two share colour, marker and line style; the marker
+    names the method and the line style the graph."""
+    rows = [{"method": m, "graph": g, "maps": maps} for m in ("latenttom", "latenttom_sl")
+            for g in ("chain", "complete") for maps in ("identity", "orthogonal", "orthogonal:8")]
+    rows.append({"method": "nddp", "graph": "-", "maps": "identity"})
+    styles = line_styles(rows)
+    assert len(styles) == 13
+    assert len({s["color"] for s in styles.values()}) == 13
+    assert {styles[f"latenttom {g} identity"]["marker"] for g in ("chain", "complete")} == {"o"}
+    assert styles["nddp"]["marker"] != styles["latenttom chain identity"]["marker"]
+    assert styles["latenttom chain identity"]["linestyle"] != styles["latenttom complete identity"]["linestyle"]
+    assert styles["latenttom chain identity"]["linestyle"] == styles["latenttom_sl chain orthogonal"]["linestyle"] == "--"
+    assert styles["nddp"]["linestyle"] == "-" and styles["latenttom complete identity"]["linestyle"] == ":"
+    other = line_styles(rows[:1] + [{"method": "latenttom", "graph": g, "maps": "identity"} for g in ("star", "grid:2x2")])
+    assert len({str(s["linestyle"]) for s in other.values()}) == 3  # graphs past the four named get patterns of their own
 
 
 def test_the_example_sweep_uses_the_public_api_only():

@@ -329,11 +329,11 @@ def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> l
                   "messages": ("messages_per_step", "messages per control step")}
     lines: dict[str, list[dict]] = {}
     for r in rows:
-        label = r["method"] if r["graph"] == "-" else f"{r['method']} {r['graph']} {r['maps']}"
-        lines.setdefault(label, []).append(r)
+        lines.setdefault(line_label(r), []).append(r)
+    styles = line_styles(rows)
     figures = []
     for name, (key, ylabel) in quantities.items():
-        fig, ax = plt.subplots(figsize=(6, 4))
+        fig, ax = plt.subplots(figsize=(8, 4))
         for i, (label, points) in enumerate(lines.items()):
             pts = sorted((p["n_arms"], p[key], *p["success_ci95"]) for p in points if p[key] is not None)
             if not pts:
@@ -341,16 +341,40 @@ def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> l
             n, value, lo, hi = (np.array(column, dtype=float) for column in zip(*pts))
             if name == "success":
                 shift = 0.04 * (i - (len(lines) - 1) / 2)
-                ax.errorbar(n + shift, value, yerr=[value - lo, hi - value], marker="o", capsize=3, label=label)
+                ax.errorbar(n + shift, value, yerr=[value - lo, hi - value], capsize=3, label=label, **styles[label])
             else:
-                ax.plot(n, value, marker="o", label=label)
+                ax.plot(n, value, label=label, **styles[label])
         ax.set_xticks(sorted({r["n_arms"] for r in rows}))
         ax.set_xlabel("arms N")
         ax.set_ylabel(ylabel)
         ax.set_title(f"{task}: {ylabel} against N")
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
         figures.append(save_figure(fig, out / f"{prefix}{name}.png"))
     return figures
+
+
+def line_label(row: dict) -> str:
+    """A figure line's name: the method, and for a method with a graph its graph and maps."""
+    return row["method"] if row["graph"] == "-" else f"{row['method']} {row['graph']} {row['maps']}"
+
+
+def line_styles(rows: list[dict]) -> dict[str, dict]:
+    """Matplotlib keyword arguments per figure line (:func:`line_label`): the marker names the method (by
+    sorted name), the line style the graph (the same in every figure: no graph ``-`` solid, ``chain``
+    dashed, ``complete`` dotted, ``ring`` dash-dotted, any other a dash pattern of its own), and each line
+    has a colour of its own (``tab10``, ``tab20`` past ten lines), so that no two lines look the same."""
+    from matplotlib import colormaps
+
+    lines = {line_label(r): r for r in rows}  # a label fixes its method and graph
+    methods = sorted({r["method"] for r in rows})
+    dashes: dict[str, object] = {"-": "-", "chain": "--", "complete": ":", "ring": "-."}
+    others = sorted({r["graph"] for r in rows} - dashes.keys())
+    dashes.update({g: (0, (6, 2 + i, 1, 2 + i)) for i, g in enumerate(others)})
+    colours = colormaps["tab10" if len(lines) <= 10 else "tab20"].colors
+    markers = "os^DvP*X"
+    return {label: {"color": colours[i % len(colours)], "marker": markers[methods.index(r["method"]) % len(markers)],
+                    "linestyle": dashes[r["graph"]]}
+            for i, (label, r) in enumerate(lines.items())}
 
 
 def main(argv: list[str] | None = None) -> int:
