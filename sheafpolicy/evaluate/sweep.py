@@ -362,7 +362,7 @@ def line_styles(rows: list[dict]) -> dict[str, dict]:
     """Matplotlib keyword arguments per figure line (:func:`line_label`): the marker names the method (by
     sorted name), the line style the graph (the same in every figure: no graph ``-`` solid, ``chain``
     dashed, ``complete`` dotted, ``ring`` dash-dotted, any other a dash pattern of its own), and each line
-    has a colour of its own (``tab10``, ``tab20`` past ten lines), so that no two lines look the same."""
+    has a colour of its own (``tab10``, ``tab20`` past ten lines; colours repeat past twenty)."""
     from matplotlib import colormaps
 
     lines = {line_label(r): r for r in rows}  # a label fixes its method and graph
