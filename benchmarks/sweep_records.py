@@ -25,7 +25,6 @@ cell's (``n<N>/latenttom_sl/<graph>_<maps>/seed_<k>/eval/nominal``).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import re
 import sys
@@ -35,6 +34,7 @@ from typing import Any
 from sheafpolicy.data.replay_buffer import ReplayBuffer
 from sheafpolicy.envs.properties import wilson_interval
 from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.metrics import read_metrics
 
 CONSENSUS_FREE = ("nddp", "cdp")  # methods whose sweep cells have no graph or maps
 CHECKPOINT_EVAL = re.compile(r"nominal_(\d+)ep_step_(\d{8})")
@@ -51,22 +51,19 @@ def successes(summary: dict[str, Any]) -> int:
     return round(summary["success_mean"] * summary["episodes"])
 
 
-def loss_means(run: Path, last_step: int, columns: tuple[str, ...]) -> dict[str, float]:
-    """Mean of each ``metrics.csv`` column over steps ``last_step - 999 .. last_step``."""
-    with open(run / "metrics.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if last_step - 999 <= int(r["step"]) <= last_step]
+def loss_means(metrics: list[dict[str, float]], last_step: int, columns: tuple[str, ...]) -> dict[str, float]:
+    """Mean of each ``metrics.csv`` column (rows of :func:`read_metrics`) over steps ``last_step - 999 .. last_step``."""
+    rows = [r for r in metrics if last_step - 999 <= r["step"] <= last_step]
     if not rows:
-        raise SystemExit(f"sweep_records: {run}/metrics.csv has no steps {last_step - 999}..{last_step}")
-    return {c: sum(float(r[c]) for r in rows) / len(rows) for c in columns if c in rows[0]}
+        raise SystemExit(f"sweep_records: metrics.csv has no steps {last_step - 999}..{last_step}")
+    return {c: sum(r[c] for r in rows) / len(rows) for c in columns if c in rows[0]}
 
 
-def run_key(run: Path, sl: bool) -> dict[str, Any]:
+def run_key(run: Path) -> dict[str, Any]:
     """The record's key from the run's config and its dataset's agents."""
     cfg = json.loads((run / "config.json").read_text())
-    if sl and cfg["method"] != "latenttom":
-        raise SystemExit(f"sweep_records: --sl needs a latenttom run; {run} is {cfg['method']!r}")
     key: dict[str, Any] = {"n_arms": len(ReplayBuffer.open(cfg["data"]).attrs["agents"]),
-                           "method": "latenttom_sl" if sl else cfg["method"], "seed": cfg["seed"]}
+                           "method": cfg["method"], "seed": cfg["seed"]}
     if cfg["method"] in CONSENSUS_FREE:
         return {**key, "graph": "-", "maps": "-"}
     key.update(graph=cfg["graph"], maps=cfg["policy"]["restriction_maps"])
@@ -75,7 +72,7 @@ def run_key(run: Path, sl: bool) -> dict[str, Any]:
     return key
 
 
-def final_record(run: Path, sl: bool, more: str) -> dict[str, Any]:
+def final_record(run: Path, key: dict[str, Any], metrics: list[dict[str, float]], sl: bool, more: str) -> dict[str, Any]:
     """The final checkpoint on the sweep's starts and on the ``more`` evaluation, pooled."""
     sweep_eval = run.parents[2] / "latenttom_sl" / run.parent.name / run.name / "eval" / "nominal" if sl \
         else run / "eval" / "nominal"
@@ -85,19 +82,19 @@ def final_record(run: Path, sl: bool, more: str) -> dict[str, Any]:
                          f"{extra['checkpoint']}")
     wins, episodes = successes(first) + successes(extra), first["episodes"] + extra["episodes"]
     low, high = wilson_interval(wins, episodes)
-    record = {**run_key(run, sl), "checkpoint": first["checkpoint"], f"first_{first['episodes']}": successes(first),
+    record = {**key, "method": "latenttom_sl" if sl else key["method"], "checkpoint": first["checkpoint"], f"first_{first['episodes']}": successes(first),
               f"next_{extra['episodes']}": successes(extra), "successes": wins, "episodes": episodes,
               "success_ci95": [round(low, 4), round(high, 4)]}
     if "handoffs_mean" in first:  # relay_n
         record[f"handoffs_mean_first_{first['episodes']}"] = round(first["handoffs_mean"], 2)
         record[f"handoffs_mean_next_{extra['episodes']}"] = round(extra["handoffs_mean"], 2)
     step = int(first["checkpoint"].removeprefix("step_"))
-    for column, mean in loss_means(run, step, ("diffusion", "nc")).items():
+    for column, mean in loss_means(metrics, step, ("diffusion", "nc")).items():
         record[f"{column}_loss_mean_{step - 999}_{step}"] = float(f"{mean:.3g}") if column == "nc" else round(mean, 4)
     return record
 
 
-def checkpoint_records(run: Path) -> list[dict[str, Any]]:
+def checkpoint_records(run: Path, key: dict[str, Any], metrics: list[dict[str, float]]) -> list[dict[str, Any]]:
     """Each kept checkpoint's evaluation (``RUN/eval/nominal_<n>ep_step_<step>``) on the sweep's starts."""
     records = []
     for directory in sorted((run / "eval").iterdir()):
@@ -105,13 +102,13 @@ def checkpoint_records(run: Path) -> list[dict[str, Any]]:
         if match is None:
             continue
         summary, step = read_summary(directory), int(match.group(2))
-        record = {**run_key(run, sl=False), "step": step, "episodes": summary["episodes"]}
+        record = {**key, "step": step, "episodes": summary["episodes"]}
         if "handoffs_mean" in summary:  # relay_n: success rate and hand-offs, as its earlier records
             record.update(success=summary["success_mean"], handoffs_mean=summary["handoffs_mean"],
                           handoffs_std=summary["handoffs_std"])
         else:
             record["successes"] = successes(summary)
-        record["diffusion_loss_mean_last_1000"] = round(loss_means(run, step, ("diffusion",))["diffusion"], 4)
+        record["diffusion_loss_mean_last_1000"] = round(loss_means(metrics, step, ("diffusion",))["diffusion"], 4)
         records.append(record)
     return records
 
@@ -137,11 +134,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sl", action="store_true", help="the latenttom run evaluated as latenttom_sl")
     args = parser.parse_args(argv)
     what = f"records of benchmarks/sweep_records.py ({' '.join(sys.argv[1:])})"
-    record = final_record(args.run, args.sl, args.more)
+    key, metrics = run_key(args.run), read_metrics(args.run / "metrics.csv")
+    if args.sl and key["method"] != "latenttom":
+        raise SystemExit(f"sweep_records: --sl needs a latenttom run; {args.run} is {key['method']!r}")
+    record = final_record(args.run, key, metrics, args.sl, args.more)
     add_records(args.out, [record], what)
     print(json.dumps(record))
     if args.checkpoints_out is not None and not args.sl:
-        records = checkpoint_records(args.run)
+        records = checkpoint_records(args.run, key, metrics)
         add_records(args.checkpoints_out, records, what)
         for r in records:
             print(json.dumps(r))
