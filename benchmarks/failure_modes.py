@@ -178,20 +178,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sl", action="store_true", help="evaluate latenttom runs with SL at inference")
     parser.add_argument("--out", type=Path, default=None, help="records (default: results/<task>_failure_modes.json)")
     args = parser.parse_args(argv)
+    from filelock import FileLock
+
     from sheafpolicy.train.checkpoint import atomic_write_text
+
+    def classified(out: Path, key: tuple) -> tuple[list[dict], list[dict]]:
+        """The records of ``out``, and those among them made with ``key``'s run and settings."""
+        records = json.loads(out.read_text())["records"] if out.is_file() else []
+        return records, [r for r in records
+                         if (r["run"], r["episodes"], r["seed"], r["requested_n_action_steps"], r["sl"]) == key]
 
     for run in args.runs:
         task = json.loads((Path(run) / "config.json").read_text())["task"]
         out = args.out or RESULTS / f"{task}_failure_modes.json"
-        records = json.loads(out.read_text())["records"] if out.is_file() else []
         key = (run, args.episodes, args.seed, args.n_action_steps, args.sl)
-        done = [r for r in records
-                if (r["run"], r["episodes"], r["seed"], r["requested_n_action_steps"], r["sl"]) == key]
+        done = classified(out, key)[1]
         if not done:  # a rerun skips the runs already classified with these settings
             done = [{**failure_modes(run, args.episodes, args.seed, args.n_action_steps, args.sl),
                      "requested_n_action_steps": args.n_action_steps, "sl": args.sl}]
-            records.append(done[0])
-            atomic_write_text(out, json.dumps({"records": records}, indent=1) + "\n")
+            with FileLock(str(out) + ".lock"):  # several runs of this script may share the file
+                records, again = classified(out, key)
+                if not again:
+                    atomic_write_text(out, json.dumps({"records": [*records, done[0]]}, indent=1) + "\n")
         print(json.dumps({k: done[0][k] for k in ("run", "method", "counts")}), flush=True)
     return 0
 

@@ -114,15 +114,18 @@ def checkpoint_records(run: Path, key: dict[str, Any], metrics: list[dict[str, f
 
 
 def add_records(path: Path, new: list[dict[str, Any]], what: str) -> None:
-    """Replace the records of ``path`` that share a new one's key (all but its results), then write atomically."""
-    data = json.loads(path.read_text()) if path.is_file() else {"what": what, "records": []}
+    """Replace the records of ``path`` that share a new one's key (all but its results), then write atomically,
+    under the file's lock (the cells of a sweep finish side by side and share the file)."""
+    from filelock import FileLock
 
     def key(record: dict[str, Any]) -> tuple:
         return tuple(record.get(k) for k in ("n_arms", "method", "seed", "graph", "maps", "edge_dim", "checkpoint", "step"))
 
     replaced = {key(r) for r in new}
-    data["records"] = [r for r in data["records"] if key(r) not in replaced] + new
-    atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    with FileLock(str(path) + ".lock"):
+        data = json.loads(path.read_text()) if path.is_file() else {"what": what, "records": []}
+        data["records"] = [r for r in data["records"] if key(r) not in replaced] + new
+        atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -68,3 +68,24 @@ def test_refuses_mismatched_checkpoints_and_missing_evaluations(cell, tmp_path):
     with pytest.raises(SystemExit, match="no evaluation at .*nominal_100ep_seed9/summary.json"):
         sweep_records.main([str(cell), "--more", "nominal_100ep_seed9", "--out", str(tmp_path / "x.json")])
     assert not (tmp_path / "x.json").exists()
+
+
+def test_add_records_waits_for_the_files_lock(tmp_path):
+    """Two post-processing jobs finishing together must not drop each other's records: a writer
+    holding the records file's lock keeps add_records from reading the file until it lets go."""
+    import threading
+
+    from filelock import FileLock
+
+    path = tmp_path / "records.json"
+    first = {"n_arms": 3, "method": "nddp", "seed": 0, "successes": 5}
+    second = {"n_arms": 3, "method": "latenttom", "seed": 0, "successes": 7}
+    with FileLock(str(path) + ".lock"):
+        writer = threading.Thread(target=sweep_records.add_records, args=(path, [second], "test"))
+        writer.start()
+        writer.join(timeout=0.5)
+        assert writer.is_alive() and not path.exists()
+        path.write_text(json.dumps({"what": "test", "records": [first]}))  # the lock holder's own write
+    writer.join(timeout=30)
+    assert not writer.is_alive()
+    assert json.loads(path.read_text())["records"] == [first, second]
