@@ -178,28 +178,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sl", action="store_true", help="evaluate latenttom runs with SL at inference")
     parser.add_argument("--out", type=Path, default=None, help="records (default: results/<task>_failure_modes.json)")
     args = parser.parse_args(argv)
-    from filelock import FileLock
+    from sheafpolicy.train.checkpoint import update_json
 
-    from sheafpolicy.train.checkpoint import atomic_write_text
-
-    def classified(out: Path, key: tuple) -> tuple[list[dict], list[dict]]:
-        """The records of ``out``, and those among them made with ``key``'s run and settings."""
-        records = json.loads(out.read_text())["records"] if out.is_file() else []
-        return records, [r for r in records
-                         if (r["run"], r["episodes"], r["seed"], r["requested_n_action_steps"], r["sl"]) == key]
+    def classified(records: list[dict], key: tuple) -> list[dict]:
+        """The records made with ``key``'s run and settings."""
+        return [r for r in records if (r["run"], r["episodes"], r["seed"], r["requested_n_action_steps"], r["sl"]) == key]
 
     for run in args.runs:
         task = json.loads((Path(run) / "config.json").read_text())["task"]
         out = args.out or RESULTS / f"{task}_failure_modes.json"
         key = (run, args.episodes, args.seed, args.n_action_steps, args.sl)
-        done = classified(out, key)[1]
+        done = classified(json.loads(out.read_text())["records"] if out.is_file() else [], key)
         if not done:  # a rerun skips the runs already classified with these settings
             done = [{**failure_modes(run, args.episodes, args.seed, args.n_action_steps, args.sl),
                      "requested_n_action_steps": args.n_action_steps, "sl": args.sl}]
-            with FileLock(str(out) + ".lock"):  # several runs of this script may share the file
-                records, again = classified(out, key)
-                if not again:
-                    atomic_write_text(out, json.dumps({"records": [*records, done[0]]}, indent=1) + "\n")
+            # several runs of this script may share the file: append unless one of them classified it meanwhile
+            update_json(out, lambda data: data if classified(data["records"], key)
+                        else {"records": [*data["records"], done[0]]}, empty={"records": []})
         print(json.dumps({k: done[0][k] for k in ("run", "method", "counts")}), flush=True)
     return 0
 

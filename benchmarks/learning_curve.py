@@ -31,7 +31,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sheafpolicy.envs.pusht2 import ASYMMETRIC_FRICTION
-from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.checkpoint import update_json
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "learning_curve.json"
@@ -59,13 +59,8 @@ def load_records(path: Path = RESULTS) -> list[dict]:
 def add_record(record: dict, path: Path = RESULTS) -> list[dict]:
     """Append ``record`` to the records file ``path`` under its lock (several runs of this script may
     share it), atomically; returns every record."""
-    from filelock import FileLock
-
     path.parent.mkdir(parents=True, exist_ok=True)
-    with FileLock(str(path) + ".lock"):
-        records = [*load_records(path), record]
-        atomic_write_text(path, json.dumps(records, indent=1))
-    return records
+    return update_json(path, lambda records: [*records, record], empty=[])
 
 
 def dataset(root: Path, task: str, options: dict, demos: int, action_noise: float, workers: int) -> Path:

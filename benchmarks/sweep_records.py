@@ -33,7 +33,7 @@ from typing import Any
 
 from sheafpolicy.data.replay_buffer import ReplayBuffer
 from sheafpolicy.envs.properties import wilson_interval
-from sheafpolicy.train.checkpoint import atomic_write_text
+from sheafpolicy.train.checkpoint import update_json
 from sheafpolicy.train.metrics import read_metrics
 
 CONSENSUS_FREE = ("nddp", "cdp")  # methods whose sweep cells have no graph or maps
@@ -114,18 +114,15 @@ def checkpoint_records(run: Path, key: dict[str, Any], metrics: list[dict[str, f
 
 
 def add_records(path: Path, new: list[dict[str, Any]], what: str) -> None:
-    """Replace the records of ``path`` that share a new one's key (all but its results), then write atomically,
-    under the file's lock (the cells of a sweep finish side by side and share the file)."""
-    from filelock import FileLock
+    """Replace the records of ``path`` that share a new one's key (all but its results), under the
+    file's lock (the cells of a sweep finish side by side and share the file)."""
 
     def key(record: dict[str, Any]) -> tuple:
         return tuple(record.get(k) for k in ("n_arms", "method", "seed", "graph", "maps", "edge_dim", "checkpoint", "step"))
 
     replaced = {key(r) for r in new}
-    with FileLock(str(path) + ".lock"):
-        data = json.loads(path.read_text()) if path.is_file() else {"what": what, "records": []}
-        data["records"] = [r for r in data["records"] if key(r) not in replaced] + new
-        atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+    update_json(path, lambda data: {**data, "records": [r for r in data["records"] if key(r) not in replaced] + new},
+                empty={"what": what, "records": []})
 
 
 def main(argv: list[str] | None = None) -> int:

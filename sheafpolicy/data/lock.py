@@ -29,7 +29,7 @@ class LockedError(RuntimeError):
 
 
 def store_lock_file(store: str | Path) -> Path:
-    """The lock file of a zarr store: ``<store>.lock`` beside it."""
+    """The lock file of a zarr store (or any file): ``<store>.lock`` beside it."""
     store = Path(store)
     return store.with_name(store.name + ".lock")
 

@@ -22,6 +22,7 @@ import os
 import re
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +34,7 @@ __all__ = [
     "CheckpointError",
     "atomic_write_bytes",
     "atomic_write_text",
+    "update_json",
     "checkpoint_dir",
     "checkpoint_identity",
     "current_umask",
@@ -86,6 +88,20 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def update_json(path: Path, update: Callable[[Any], Any], empty: Any) -> Any:
+    """Read-modify-write of the JSON file ``path`` by several processes: under its lock
+    (``<path>.lock``, waiting for the writer that holds it), ``update`` maps the file's content
+    (``empty`` where there is no file) to the new content, written atomically and returned."""
+    from filelock import FileLock
+
+    from sheafpolicy.data.lock import store_lock_file
+
+    with FileLock(store_lock_file(path)):
+        new = update(json.loads(path.read_text()) if path.is_file() else empty)
+        atomic_write_text(path, json.dumps(new, indent=1) + "\n")
+    return new
 
 
 def _sha256(data: bytes) -> str:
