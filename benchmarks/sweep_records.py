@@ -11,8 +11,9 @@ more starts pooled, with the Wilson 95% interval, and each kept checkpoint on th
 This reads those evaluations (``RUN/eval/*/summary.json``), the run's ``config.json``, its
 dataset's agents and its ``metrics.csv``, and adds to ``--out`` one record of the final checkpoint
 (``first_<n>``, ``next_<m>``, ``successes``, ``success_ci95``; the relay's mean hand-offs on each
-set of starts; the mean training losses over the 1000 steps up to the checkpoint) and, with
-``--checkpoints-out``, one record per kept checkpoint. A record replaces the one with the same key
+set of starts and on both pooled, ``handoffs_mean`` with its normal 95% interval ``handoffs_ci95``;
+the mean training losses over the 1000 steps up to the checkpoint) and, with ``--checkpoints-out``,
+one record per kept checkpoint. A record replaces the one with the same key
 (``n_arms``, ``method``, ``seed``, ``graph``, ``maps``, ``edge_dim`` where set; ``checkpoint`` or
 ``step``). ``--sl``: the ``latenttom`` run as ``latenttom_sl``, whose sweep evaluation is that
 cell's (``n<N>/latenttom_sl/<graph>_<maps>/seed_<k>/eval/nominal``).
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 from pathlib import Path
@@ -49,6 +51,17 @@ def read_summary(directory: Path) -> dict[str, Any]:
 
 def successes(summary: dict[str, Any]) -> int:
     return round(summary["success_mean"] * summary["episodes"])
+
+
+def pooled_mean_interval(summaries: list[dict[str, Any]], metric: str) -> tuple[float, float]:
+    """Mean of ``metric`` over the episodes of all ``summaries`` and the half-width of its normal 95%
+    interval, ``1.96 s / sqrt(n)``, from each summary's ``n_i``, mean ``m_i`` and sample std ``s_i``:
+    ``s^2 = (sum (n_i - 1) s_i^2 + n_i (m_i - m)^2) / (n - 1)`` (the std of the episodes pooled)."""
+    n = sum(s["episodes"] for s in summaries)
+    mean = sum(s["episodes"] * s[f"{metric}_mean"] for s in summaries) / n
+    squares = sum((s["episodes"] - 1) * s[f"{metric}_std"] ** 2 + s["episodes"] * (s[f"{metric}_mean"] - mean) ** 2
+                  for s in summaries)
+    return mean, 1.96 * math.sqrt(squares / (n - 1) / n)
 
 
 def loss_means(metrics: list[dict[str, float]], last_step: int, columns: tuple[str, ...]) -> dict[str, float]:
@@ -88,6 +101,8 @@ def final_record(run: Path, key: dict[str, Any], metrics: list[dict[str, float]]
     if "handoffs_mean" in first:  # relay_n
         record[f"handoffs_mean_first_{first['episodes']}"] = round(first["handoffs_mean"], 2)
         record[f"handoffs_mean_next_{extra['episodes']}"] = round(extra["handoffs_mean"], 2)
+        mean, half = pooled_mean_interval([first, extra], "handoffs")
+        record["handoffs_mean"], record["handoffs_ci95"] = round(mean, 2), [round(mean - half, 2), round(mean + half, 2)]
     step = int(first["checkpoint"].removeprefix("step_"))
     for column, mean in loss_means(metrics, step, ("diffusion", "nc")).items():
         record[f"{column}_loss_mean_{step - 999}_{step}"] = float(f"{mean:.3g}") if column == "nc" else round(mean, 4)

@@ -3,6 +3,7 @@ the key read from the run, the kept checkpoints, replacement on a rerun, and its
 
 import importlib.util
 import json
+import statistics
 from pathlib import Path
 
 import pytest
@@ -15,10 +16,15 @@ sweep_records = importlib.util.module_from_spec(SPEC)
 SPEC.loader.exec_module(sweep_records)
 
 
-def write_eval(directory: Path, episodes: int, wins: int, checkpoint: str = "step_00024000", handoffs: float = 1.5):
+FIRST_HANDOFFS = [1, 2] * 25  # per-episode hand-offs of the sweep's 50 starts
+NEXT_HANDOFFS = [0, 2, 4, 2] * 25  # and of the 100 more
+
+
+def write_eval(directory: Path, episodes: int, wins: int, checkpoint: str = "step_00024000",
+               handoffs: list[int] = FIRST_HANDOFFS):
     directory.mkdir(parents=True)
     summary = {"episodes": episodes, "success_mean": wins / episodes, "checkpoint": checkpoint,
-               "handoffs_mean": handoffs, "handoffs_std": 0.5}
+               "handoffs_mean": statistics.mean(handoffs), "handoffs_std": statistics.stdev(handoffs)}
     (directory / "summary.json").write_text(json.dumps(summary))
 
 
@@ -36,7 +42,7 @@ def cell(tmp_path, monkeypatch):
         + [f"{s},{0.3 if s > 5000 else 7.0},0.004,1" for s in (4000, 5500, 6000)]
     (run / "metrics.csv").write_text("\n".join(rows) + "\n")
     write_eval(run / "eval" / "nominal", 50, 3)
-    write_eval(run / "eval" / "nominal_100ep_seed200000", 100, 7, handoffs=2.0)
+    write_eval(run / "eval" / "nominal_100ep_seed200000", 100, 7, handoffs=NEXT_HANDOFFS)
     write_eval(run / "eval" / "nominal_100ep_seed200000_sl", 100, 9)
     write_eval(tmp_path / "n3" / "latenttom_sl" / "chain_orthogonal" / "seed_1" / "eval" / "nominal", 50, 4)
     write_eval(run / "eval" / "nominal_50ep_step_00006000", 50, 1, checkpoint="step_00006000")
@@ -49,16 +55,20 @@ def test_final_and_checkpoint_records(cell, tmp_path):
         assert sweep_records.main([str(cell), "--out", str(out), "--checkpoints-out", str(ckpts)]) == 0
     assert sweep_records.main([str(cell), "--sl", "--out", str(out)]) == 0
     plain, sl = json.loads(out.read_text())["records"]
+    episodes = FIRST_HANDOFFS + NEXT_HANDOFFS  # the interval of the 150 episodes' mean, from the episodes themselves
+    mean, half = statistics.mean(episodes), 1.96 * statistics.stdev(episodes) / len(episodes) ** 0.5
     key = {"n_arms": 3, "seed": 1, "graph": "chain", "maps": "orthogonal", "edge_dim": 8}
     assert plain == {**key, "method": "latenttom", "checkpoint": "step_00024000", "first_50": 3, "next_100": 7,
                      "successes": 10, "episodes": 150,
                      "success_ci95": [round(b, 4) for b in wilson_interval(10, 150)],
                      "handoffs_mean_first_50": 1.5, "handoffs_mean_next_100": 2.0,
+                     "handoffs_mean": round(mean, 2), "handoffs_ci95": [round(mean - half, 2), round(mean + half, 2)],
                      "diffusion_loss_mean_23001_24000": 0.1, "nc_loss_mean_23001_24000": 0.002}
     assert (sl["method"], sl["first_50"], sl["next_100"], sl["successes"]) == ("latenttom_sl", 4, 9, 13)
     (checkpoint,) = json.loads(ckpts.read_text())["records"]
     assert checkpoint == {**key, "method": "latenttom", "step": 6000, "episodes": 50, "success": 0.02,
-                          "handoffs_mean": 1.5, "handoffs_std": 0.5, "diffusion_loss_mean_last_1000": 0.3}
+                          "handoffs_mean": 1.5, "handoffs_std": statistics.stdev(FIRST_HANDOFFS),
+                          "diffusion_loss_mean_last_1000": 0.3}
 
 
 def test_refuses_mismatched_checkpoints_and_missing_evaluations(cell, tmp_path):
