@@ -1,4 +1,4 @@
-"""The sweep's figures over several sweeps: success, latency, training and messages against N.
+"""The sweep's figures over several sweeps: success, latency, training, messages and hand-offs against N.
 
 ``sheafpolicy sweep`` draws its figures from the cells of one invocation. Sweeps run in pieces
 (one N, one graph or one ``--first-seed`` at a time, as a shared machine allows) each write a

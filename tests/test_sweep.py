@@ -63,6 +63,7 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
         assert r["episodes"] == 1 and 0 <= r["success_ci95"][0] <= r["success"] <= r["success_ci95"][1] <= 1
         assert r["latency_p50_ms"] > 0 and r["latency_p99_ms"] >= r["latency_p50_ms"] and r["peak_memory_mb"] > 0
         assert r["train_seconds"] > 0
+        assert 0 <= r["handoffs_mean"] <= 2  # the relay's progress: hand-offs of its N - 1 = 2
     # latenttom_sl is the latenttom run of its cell, measured and evaluated with SL (its messages above)
     own = out / "n3" / "latenttom_sl" / "complete_identity" / "seed_0"
     assert (own / "inference.json").is_file() and not (own / "checkpoints").exists()
@@ -72,7 +73,8 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     assert json.loads((run / "config.json").read_text())["graph"] == "complete"
     assert json.loads((run / "config.json").read_text())["policy"]["restriction_maps"] == "identity"
     assert "cut to 2 steps and 1 demonstrations per N" in (out / "results.md").read_text()
-    for figure in ("success.png", "latency.png", "training.png", "messages.png"):
+    assert "hand-offs" in (out / "results.md").read_text()
+    for figure in ("success.png", "latency.png", "training.png", "messages.png", "handoffs.png"):
         assert (out / figure).stat().st_size > 0
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.name in ("manifest.json", "inference.json", "summary.json")}
     assert sweep_main(argv) == 0  # everything is cached
@@ -132,6 +134,8 @@ def test_figures_of_rows_joined_from_several_sweeps(tmp_path):
     figures = write_figures(tmp_path, "relay_n", rows, prefix="joined_")
     assert sorted(f.name for f in figures) == ["joined_latency.png", "joined_messages.png", "joined_success.png",
                                                "joined_training.png"]
+    rows[1]["handoffs_mean"] = 1.5  # one row with the relay's progress: a fifth figure, the others' lines skipped
+    assert "joined_handoffs.png" in {f.name for f in write_figures(tmp_path, "relay_n", rows, prefix="joined_")}
     assert all(f.parent == tmp_path and f.stat().st_size > 0 for f in figures)
 
 
@@ -193,6 +197,16 @@ def test_join_results_keeps_the_row_with_more_seeds_where_seeds_overlap():
                             _payload("relay_n", [_row(1, 9, 50, 90.0)], seeds=[2])])
     assert (rows[0]["seeds"], rows[0]["successes"], rows[0]["episodes"]) == (3, 29, 150)
     assert rows[0]["latency_p50_ms"] == (2 * 60.0 + 90.0) / 3
+
+
+def test_join_results_pools_hand_offs_over_episodes_where_every_seed_has_them():
+    """A progress mean is weighted by episodes (unlike a measured quantity, by seeds), and it is left
+    out of a cell one of whose rows lacks it (a results.json from before it was recorded)."""
+    first, second = {**_row(1, 7, 50, 80.0), "handoffs_mean": 1.0}, {**_row(1, 9, 150, 60.0), "handoffs_mean": 3.0}
+    _, (pooled,) = join_results([_payload("relay_n", [first], seeds=[0]), _payload("relay_n", [second], seeds=[1])])
+    assert pooled["handoffs_mean"] == (50 * 1.0 + 150 * 3.0) / 200 and pooled["latency_p50_ms"] == 70.0
+    _, (partial,) = join_results([_payload("relay_n", [first], seeds=[0]), _payload("relay_n", [_row(1, 9, 150, 60.0)], seeds=[1])])
+    assert "handoffs_mean" not in partial
 
 
 def test_join_results_refuses_two_tasks():

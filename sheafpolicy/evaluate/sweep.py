@@ -196,28 +196,36 @@ MEASURED = ("samples_per_s", "train_seconds", "latency_p50_ms", "latency_p99_ms"
             "peak_memory_mb")
 
 
+#: per-episode means of the task's own progress, pooled over episodes (relay_n: hand-offs of its N - 1).
+PROGRESS = ("handoffs_mean",)
+
+
 def pool_rows(rows: list[dict]) -> dict[str, Any]:
     """One cell's rows over disjoint seeds as one row: ``successes``, ``episodes`` and ``seeds``
-    summed, ``success = successes / episodes`` with its Wilson 95% interval, and each measured
-    quantity the mean over seeds (each row weighted by its ``seeds``; a quantity a row lacks is skipped)."""
+    summed, ``success = successes / episodes`` with its Wilson 95% interval, each measured
+    quantity the mean over seeds (each row weighted by its ``seeds``; a quantity a row lacks is
+    skipped) and each progress mean the mean over episodes (each row weighted by its ``episodes``;
+    left out unless every row has it, since it would not be the mean of the cell's episodes)."""
     seeds = sum(r["seeds"] for r in rows)
     episodes = sum(r["episodes"] for r in rows)
     successes = sum(r["successes"] for r in rows)
 
-    def mean(key):
+    def mean(key, weight):
         known = [r for r in rows if r.get(key) is not None]
-        return float(np.average([r[key] for r in known], weights=[r["seeds"] for r in known])) if known else None
+        return float(np.average([r[key] for r in known], weights=[r[weight] for r in known])) if known else None
 
     return {**{k: rows[0][k] for k in ("n_arms", "method", "graph", "maps")}, "seeds": seeds, "episodes": episodes,
             "successes": successes, "success": successes / episodes,
-            "success_ci95": list(wilson_interval(successes, episodes)), **{k: mean(k) for k in MEASURED}}
+            "success_ci95": list(wilson_interval(successes, episodes)), **{k: mean(k, "seeds") for k in MEASURED},
+            **{k: mean(k, "episodes") for k in PROGRESS if all(r.get(k) is not None for r in rows)}}
 
 
 def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
     """One cell's row from its per-seed results (``episodes``, ``success`` rate, the measured quantities)."""
     n, method, graph, maps = cell
     return pool_rows([{"n_arms": n, "method": method, "graph": graph, "maps": maps, "seeds": 1, "episodes": s["episodes"],
-                       "successes": int(round(s["success"] * s["episodes"])), **{k: s.get(k) for k in MEASURED}}
+                       "successes": int(round(s["success"] * s["episodes"])),
+                       **{k: s.get(k) for k in MEASURED}, **{k: s[k] for k in PROGRESS if k in s}}
                       for s in seeds])
 
 
@@ -273,6 +281,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                 seconds = run_training(job)
                 summary = run_evaluation(job, job.evaluations[0])
                 per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],
+                                 **{k: summary[k] for k in PROGRESS if k in summary},
                                  "samples_per_s": _samples_per_s(run_dir), "train_seconds": seconds,
                                  **_measured(job, args.latency_calls)})
             rows.append(_cell_row(cell, per_seed))
@@ -307,6 +316,10 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
               _fmt(r["samples_per_s"], ".0f"), _fmt(r["train_seconds"], ".0f"),
               f"{_fmt(r['latency_p50_ms'])}/{_fmt(r['latency_p99_ms'])}", _fmt(r["peak_memory_mb"], ".0f"),
               _fmt(r["messages_per_step"], ".2f"), _fmt(r["bytes_per_step"], ".0f")] for r in rows]
+    if any("handoffs_mean" in r for r in rows):  # relay_n: how far the object got, where few episodes finish
+        header.append("hand-offs")
+        for line, r in zip(table, rows):
+            line.append(f"{_fmt(r.get('handoffs_mean'), '.2f')} of {r['n_arms'] - 1}")
     seeds = f"seed {args.first_seed}" if args.seeds == 1 else f"seeds {args.first_seed}..{args.seed_range[-1]}"
     lines = [f"# sweep: {args.task}, {seeds} x {args.episodes} episodes per cell, {args.steps} training "
              f"steps, {args.collect_episodes} demonstrations per N, recipe {args.recipe}", "", f"    {command}", "",
@@ -319,7 +332,8 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
 
 def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> list[Path]:
     """The sweep's figures in ``out``, one per quantity against N, each named ``<prefix><quantity>.png``
-    (``success`` with Wilson 95% error bars, ``latency``, ``training``, ``messages``), one line per method,
+    (``success`` with Wilson 95% error bars, ``latency``, ``training``, ``messages``; ``handoffs`` where
+    rows have ``handoffs_mean``, the mean hand-offs over the relay's N - 1), one line per method,
     graph and maps, from ``rows`` as ``results.json`` holds them. On ``success.png`` the lines are shifted apart in N by a
     little, so that overlapping intervals stay readable."""
     import matplotlib.pyplot as plt
@@ -327,6 +341,10 @@ def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> l
     quantities = {"success": ("success", "success rate"), "latency": ("latency_p50_ms", "inference latency p50 (ms)"),
                   "training": ("train_seconds", "seconds to the step budget"),
                   "messages": ("messages_per_step", "messages per control step")}
+    if any("handoffs_mean" in r for r in rows):
+        quantities["handoffs"] = ("handoffs_fraction", "hand-offs per episode / (N - 1)")
+        rows = [{**r, "handoffs_fraction": r["handoffs_mean"] / (r["n_arms"] - 1)} if "handoffs_mean" in r else r
+                for r in rows]
     lines: dict[str, list[dict]] = {}
     for r in rows:
         lines.setdefault(line_label(r), []).append(r)
@@ -335,7 +353,7 @@ def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> l
     for name, (key, ylabel) in quantities.items():
         fig, ax = plt.subplots(figsize=(8, 4))
         for i, (label, points) in enumerate(lines.items()):
-            pts = sorted((p["n_arms"], p[key], *p["success_ci95"]) for p in points if p[key] is not None)
+            pts = sorted((p["n_arms"], p[key], *p["success_ci95"]) for p in points if p.get(key) is not None)
             if not pts:
                 continue
             n, value, lo, hi = (np.array(column, dtype=float) for column in zip(*pts))
