@@ -45,9 +45,10 @@ would grip the box there:
 - ``arm contact``, ``timeout``.
 
 The "other point" and "at the point" classes are failures of coordination. Adds one record per
-run (its counts and the episode indices per class) to ``--out`` (default
-``benchmarks/results/<task>_failure_modes.json``) after every run; a rerun skips the runs it holds
-with the same settings.
+run (its counts, the episode indices per class and the checkpoint it played, ``checkpoint`` and
+``manifest_sha256``) to ``--out`` (default ``benchmarks/results/<task>_failure_modes.json``) after
+every run. A rerun skips the runs it holds with the same settings and checkpoint; a run trained on
+since is classified again, its record replacing the older checkpoint's.
 """
 
 from __future__ import annotations
@@ -151,9 +152,11 @@ def failure_modes(run_dir: str, episodes: int, seed: int, n_action_steps: int | 
 
     from sheafpolicy.evaluate.loading import load_run
     from sheafpolicy.evaluate.rollout import run_episode
+    from sheafpolicy.train.checkpoint import checkpoint_identity, latest_checkpoint
 
     torch.set_num_threads(1)
-    policy, env, _ = load_run(run_dir, consensus_at_inference=sl)
+    checkpoint = latest_checkpoint(run_dir)
+    policy, env, _ = load_run(checkpoint, consensus_at_inference=sl)
     if env.name not in TASKS:
         raise ValueError(f"{run_dir} was trained on {env.name}; failure classes exist for {sorted(TASKS)}")
     snapshot, classify = TASKS[env.name]
@@ -166,7 +169,7 @@ def failure_modes(run_dir: str, episodes: int, seed: int, n_action_steps: int | 
     env.close()
     return {"run": run_dir, "task": env.name, "method": policy.cfg.method, "episodes": episodes, "seed": seed,
             "n_action_steps": executed, "counts": {c: len(v) for c, v in sorted(classes.items())},
-            "episodes_by_class": classes}
+            "episodes_by_class": classes, **checkpoint_identity(checkpoint)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,24 +181,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sl", action="store_true", help="evaluate latenttom runs with SL at inference")
     parser.add_argument("--out", type=Path, default=None, help="records (default: results/<task>_failure_modes.json)")
     args = parser.parse_args(argv)
-    from sheafpolicy.train.checkpoint import update_json
+    from sheafpolicy.train.checkpoint import checkpoint_identity, latest_checkpoint, update_json
 
-    def classified(records: list[dict], key: tuple) -> list[dict]:
-        """The records made with ``key``'s run and settings."""
-        return [r for r in records if (r["run"], r["episodes"], r["seed"], r["requested_n_action_steps"], r["sl"]) == key]
+    def settings(record: dict) -> tuple:
+        return record["run"], record["episodes"], record["seed"], record["requested_n_action_steps"], record["sl"]
+
+    def classified(records: list[dict], key: tuple, identity: dict[str, str]) -> list[dict]:
+        """The records made with ``key``'s run and settings from the checkpoint ``identity`` names."""
+        return [r for r in records if settings(r) == key and all(r.get(k) == v for k, v in identity.items())]
+
+    def replace(data: dict, record: dict, key: tuple, identity: dict[str, str]) -> dict:
+        """``data`` with ``record`` in place of its run's records with these settings (another
+        checkpoint's), unless a run of this script sharing the file classified the same meanwhile."""
+        if classified(data["records"], key, identity):
+            return data
+        return {"records": [*(r for r in data["records"] if settings(r) != key), record]}
 
     for run in args.runs:
         task = json.loads((Path(run) / "config.json").read_text())["task"]
         out = args.out or RESULTS / f"{task}_failure_modes.json"
         key = (run, args.episodes, args.seed, args.n_action_steps, args.sl)
-        done = classified(json.loads(out.read_text())["records"] if out.is_file() else [], key)
-        if not done:  # a rerun skips the runs already classified with these settings
+        newest = checkpoint_identity(latest_checkpoint(run))
+        done = classified(json.loads(out.read_text())["records"] if out.is_file() else [], key, newest)
+        if not done:
             done = [{**failure_modes(run, args.episodes, args.seed, args.n_action_steps, args.sl),
                      "requested_n_action_steps": args.n_action_steps, "sl": args.sl}]
-            # several runs of this script may share the file: append unless one of them classified it meanwhile
-            update_json(out, lambda data: data if classified(data["records"], key)
-                        else {"records": [*data["records"], done[0]]}, empty={"records": []})
-        print(json.dumps({k: done[0][k] for k in ("run", "method", "counts")}), flush=True)
+            played = {k: done[0][k] for k in newest}  # the newest checkpoint when failure_modes() loaded it
+            update_json(out, lambda data: replace(data, done[0], key, played), empty={"records": []})
+        print(json.dumps({k: done[0][k] for k in ("run", "method", "checkpoint", "counts")}), flush=True)
     return 0
 
 
