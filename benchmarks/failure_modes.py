@@ -41,7 +41,8 @@ would grip the box there:
   receiver not at either (late, or elsewhere);
 - ``dropped away from the points`` / ``stalled away from the points``: the giver let go (or
   stopped) with the box at neither point;
-- ``stalled at the goal end``: the last arm holds the box short of the goal;
+- ``dropped at the goal end`` / ``stalled at the goal end``: the last arm let go of the box, or
+  holds it, short of the goal;
 - ``arm contact``, ``timeout``.
 
 The "other point" and "at the point" classes are failures of coordination. Adds one record per
