@@ -221,7 +221,8 @@ def pool_rows(rows: list[dict]) -> dict[str, Any]:
 
 
 def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
-    """One cell's row from its per-seed results (``episodes``, ``success`` rate, the measured quantities)."""
+    """One cell's row from its per-seed results (``episodes``, ``success`` rate, the measured quantities,
+    the task's progress means where its evaluation has them)."""
     n, method, graph, maps = cell
     return pool_rows([{"n_arms": n, "method": method, "graph": graph, "maps": maps, "seeds": 1, "episodes": s["episodes"],
                        "successes": int(round(s["success"] * s["episodes"])),
