@@ -412,6 +412,25 @@ def test_a_fault_after_the_last_step_warns(toy_run, tmp_path):
         assert _eval("--ckpt", str(toy_run), "--faults", "arm1=delay:10", "--out", str(tmp_path / "delay")) == 0
 
 
+def test_evaluating_a_run_still_in_training_warns(toy_run, tmp_path):
+    """A run whose trainer holds its lock has a newest checkpoint that is not its last: the evaluation
+    says so and names the checkpoint it plays; a named checkpoint, or a run no one trains, does not warn."""
+    import warnings
+
+    from sheafpolicy.data.lock import RUN_LOCK, exclusive_lock, is_locked
+
+    with exclusive_lock(toy_run / RUN_LOCK, "the trainer's"):
+        assert is_locked(toy_run / RUN_LOCK)
+        with pytest.warns(UserWarning, match=r"is being trained by another process .* newest checkpoint so far, step_"):
+            assert _eval("--ckpt", str(toy_run), "--out", str(tmp_path / "busy")) == 0
+    assert not is_locked(toy_run / RUN_LOCK) and not is_locked(tmp_path / "absent.lock")
+    assert not (tmp_path / "absent.lock").exists()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert _eval("--ckpt", str(toy_run), "--out", str(tmp_path / "idle")) == 0
+    assert not [w for w in caught if "being trained" in str(w.message)]
+
+
 # ---------------------------------------------------------------- lockstep (vectorised) evaluation
 
 

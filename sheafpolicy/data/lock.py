@@ -18,7 +18,7 @@ from pathlib import Path
 
 from filelock import FileLock, Timeout
 
-__all__ = ["RUN_LOCK", "LockedError", "exclusive_lock", "store_lock_file"]
+__all__ = ["RUN_LOCK", "LockedError", "exclusive_lock", "is_locked", "store_lock_file"]
 
 #: the lock file inside a run directory
 RUN_LOCK = ".lock"
@@ -48,3 +48,18 @@ def exclusive_lock(lock_file: str | Path, what: str) -> Iterator[None]:
         yield
     finally:
         lock.release()
+
+
+def is_locked(lock_file: str | Path) -> bool:
+    """Whether another process holds ``lock_file`` now (one immediate try, let go at once; a lock
+    file that does not exist is not held, and it is not created)."""
+    lock_file = Path(lock_file)
+    if not lock_file.is_file():
+        return False
+    lock = FileLock(lock_file, timeout=0)
+    try:
+        lock.acquire()
+    except Timeout:
+        return True
+    lock.release()
+    return False

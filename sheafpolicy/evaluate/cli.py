@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from sheafpolicy.data.errors import USER_ERRORS, report
+from sheafpolicy.data.lock import RUN_LOCK, is_locked
 from sheafpolicy.evaluate.evaluator import EVAL_SEED, LOCKSTEP, evaluate_checkpoint
 from sheafpolicy.evaluate.faults import inactive_faults, parse_faults
 from sheafpolicy.evaluate.loading import make_env_for
@@ -168,10 +169,13 @@ def _plot_embeddings(args: argparse.Namespace, env_options: dict[str, Any], path
 def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str, Any]:
     """What the evaluation is made of, checked before any episode: the faults against the agents and
     the episode length (a fault that cannot act is a warning), the env options (by making the env),
-    the checkpoint and its weights."""
+    the checkpoint and its weights (a run still in training is a warning: its newest checkpoint is not its last)."""
     from sheafpolicy.train.build import missing_ema
 
     checkpoint = latest_checkpoint(args.ckpt)
+    if is_locked(Path(args.ckpt) / RUN_LOCK):  # a run directory whose training goes on
+        warnings.warn(f"{args.ckpt} is being trained by another process (it holds {Path(args.ckpt) / RUN_LOCK}); "
+                      f"this evaluates its newest checkpoint so far, {checkpoint.name}", stacklevel=2)
     state = load_state(checkpoint)
     if not args.no_ema and not (checkpoint / "ema.safetensors").is_file():
         raise missing_ema(checkpoint, state)
