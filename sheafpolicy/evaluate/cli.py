@@ -173,8 +173,9 @@ def _settings(args: argparse.Namespace, env_options: dict[str, Any]) -> dict[str
     from sheafpolicy.train.build import missing_ema
 
     checkpoint = latest_checkpoint(args.ckpt)
-    if is_locked(Path(args.ckpt) / RUN_LOCK):  # a run directory whose training goes on
-        warnings.warn(f"{args.ckpt} is being trained by another process (it holds {Path(args.ckpt) / RUN_LOCK}); "
+    run_lock = Path(args.ckpt) / RUN_LOCK
+    if is_locked(run_lock):  # a run directory whose training goes on
+        warnings.warn(f"{args.ckpt} is being trained by another process (it holds {run_lock}); "
                       f"this evaluates its newest checkpoint so far, {checkpoint.name}", stacklevel=2)
     state = load_state(checkpoint)
     if not args.no_ema and not (checkpoint / "ema.safetensors").is_file():

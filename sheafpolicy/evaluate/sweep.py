@@ -196,15 +196,15 @@ MEASURED = ("samples_per_s", "train_seconds", "latency_p50_ms", "latency_p99_ms"
             "peak_memory_mb")
 
 
-#: per-episode means of the task's own progress, pooled over episodes (relay_n: hand-offs of its N - 1).
-PROGRESS = ("handoffs_mean",)
+#: relay_n's progress: the mean hand-offs per episode (of its N - 1), pooled over episodes.
+HANDOFFS = "handoffs_mean"
 
 
 def pool_rows(rows: list[dict]) -> dict[str, Any]:
     """One cell's rows over disjoint seeds as one row: ``successes``, ``episodes`` and ``seeds``
     summed, ``success = successes / episodes`` with its Wilson 95% interval, each measured
     quantity the mean over seeds (each row weighted by its ``seeds``; a quantity a row lacks is
-    skipped) and each progress mean the mean over episodes (each row weighted by its ``episodes``;
+    skipped) and the relay's hand-offs the mean over episodes (each row weighted by its ``episodes``;
     left out unless every row has it, since it would not be the mean of the cell's episodes)."""
     seeds = sum(r["seeds"] for r in rows)
     episodes = sum(r["episodes"] for r in rows)
@@ -217,16 +217,16 @@ def pool_rows(rows: list[dict]) -> dict[str, Any]:
     return {**{k: rows[0][k] for k in ("n_arms", "method", "graph", "maps")}, "seeds": seeds, "episodes": episodes,
             "successes": successes, "success": successes / episodes,
             "success_ci95": list(wilson_interval(successes, episodes)), **{k: mean(k, "seeds") for k in MEASURED},
-            **{k: mean(k, "episodes") for k in PROGRESS if all(r.get(k) is not None for r in rows)}}
+            **({HANDOFFS: mean(HANDOFFS, "episodes")} if all(r.get(HANDOFFS) is not None for r in rows) else {})}
 
 
 def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
     """One cell's row from its per-seed results (``episodes``, ``success`` rate, the measured quantities,
-    the task's progress means where its evaluation has them)."""
+    the relay's hand-offs where its evaluation has them)."""
     n, method, graph, maps = cell
     return pool_rows([{"n_arms": n, "method": method, "graph": graph, "maps": maps, "seeds": 1, "episodes": s["episodes"],
                        "successes": int(round(s["success"] * s["episodes"])),
-                       **{k: s.get(k) for k in MEASURED}, **{k: s[k] for k in PROGRESS if k in s}}
+                       **{k: s.get(k) for k in MEASURED}, **({HANDOFFS: s[HANDOFFS]} if HANDOFFS in s else {})}
                       for s in seeds])
 
 
@@ -282,7 +282,7 @@ def sweep(args: argparse.Namespace) -> list[dict[str, Any]]:
                 seconds = run_training(job)
                 summary = run_evaluation(job, job.evaluations[0])
                 per_seed.append({"episodes": summary["episodes"], "success": summary["success_mean"],
-                                 **{k: summary[k] for k in PROGRESS if k in summary},
+                                 **({HANDOFFS: summary[HANDOFFS]} if HANDOFFS in summary else {}),
                                  "samples_per_s": _samples_per_s(run_dir), "train_seconds": seconds,
                                  **_measured(job, args.latency_calls)})
             rows.append(_cell_row(cell, per_seed))
@@ -317,10 +317,10 @@ def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> Non
               _fmt(r["samples_per_s"], ".0f"), _fmt(r["train_seconds"], ".0f"),
               f"{_fmt(r['latency_p50_ms'])}/{_fmt(r['latency_p99_ms'])}", _fmt(r["peak_memory_mb"], ".0f"),
               _fmt(r["messages_per_step"], ".2f"), _fmt(r["bytes_per_step"], ".0f")] for r in rows]
-    if any("handoffs_mean" in r for r in rows):  # relay_n: how far the object got, where few episodes finish
+    if any(HANDOFFS in r for r in rows):  # relay_n: how far the object got, where few episodes finish
         header.append("hand-offs")
         for line, r in zip(table, rows):
-            line.append(f"{_fmt(r.get('handoffs_mean'), '.2f')} of {r['n_arms'] - 1}")
+            line.append(f"{_fmt(r.get(HANDOFFS), '.2f')} of {r['n_arms'] - 1}")
     seeds = f"seed {args.first_seed}" if args.seeds == 1 else f"seeds {args.first_seed}..{args.seed_range[-1]}"
     lines = [f"# sweep: {args.task}, {seeds} x {args.episodes} episodes per cell, {args.steps} training "
              f"steps, {args.collect_episodes} demonstrations per N, recipe {args.recipe}", "", f"    {command}", "",
@@ -342,10 +342,9 @@ def write_figures(out: Path, task: str, rows: list[dict], prefix: str = "") -> l
     quantities = {"success": ("success", "success rate"), "latency": ("latency_p50_ms", "inference latency p50 (ms)"),
                   "training": ("train_seconds", "seconds to the step budget"),
                   "messages": ("messages_per_step", "messages per control step")}
-    if any("handoffs_mean" in r for r in rows):
+    if any(HANDOFFS in r for r in rows):
         quantities["handoffs"] = ("handoffs_fraction", "hand-offs per episode / (N - 1)")
-        rows = [{**r, "handoffs_fraction": r["handoffs_mean"] / (r["n_arms"] - 1)} if "handoffs_mean" in r else r
-                for r in rows]
+        rows = [{**r, "handoffs_fraction": r[HANDOFFS] / (r["n_arms"] - 1)} if HANDOFFS in r else r for r in rows]
     lines: dict[str, list[dict]] = {}
     for r in rows:
         lines.setdefault(line_label(r), []).append(r)
