@@ -108,6 +108,28 @@ def test_resume_from_a_mid_interval_stop_replays_from_the_last_checkpoint(tmp_pa
     assert [r["step"] for r in read_metrics(tmp_path / "split" / "metrics.csv")] == list(range(1, 9))
 
 
+def test_training_seconds_add_up_over_a_resume_and_are_unknown_after_a_checkpoint_without_them(tmp_path):
+    def fit(run_dir, resume=False, stop_at=None):
+        torch.manual_seed(123)
+        trainer = Trainer(tiny_config(), tiny_policy(), SyntheticSequences(), run_dir)
+        trainer.fit(resume=resume, stop_at=stop_at)
+        return trainer.train_seconds
+
+    def recorded(run_dir):
+        return load_checkpoint(latest_checkpoint(run_dir))[1]["train_seconds"]
+
+    first = fit(tmp_path / "split", stop_at=5)
+    assert first > 0 and recorded(tmp_path / "split") == first
+    total = fit(tmp_path / "split", resume=True)
+    assert total > first and recorded(tmp_path / "split") == total  # the resumed part adds to the first
+
+    fit(tmp_path / "old", stop_at=5)
+    tensors, state = load_checkpoint(latest_checkpoint(tmp_path / "old"))
+    del state["train_seconds"]  # a checkpoint written before the trainer kept its seconds
+    save_checkpoint(latest_checkpoint(tmp_path / "old"), tensors, state)
+    assert fit(tmp_path / "old", resume=True) is None
+
+
 def test_keep_every_keeps_the_multiples_beside_the_newest_and_may_change_on_resume(tmp_path):
     def steps(run_dir):
         return [step for step, _ in list_checkpoints(run_dir)]

@@ -87,7 +87,8 @@ def run_training(job: RunJob) -> float | None:
     """Train (or resume, or skip) the job's run; the seconds its training took (None if unknown).
 
     A run directory holding a run with another config (anything but the resumable keys) is
-    refused. The seconds of a training done now are saved in ``RUN_DIR/train_seconds.json``.
+    refused. The seconds its training steps took over all its fits (an interrupted and resumed run
+    counts every part) are saved in ``RUN_DIR/train_seconds.json``.
     """
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.train.build import resolve_config
@@ -107,7 +108,7 @@ def run_training(job: RunJob) -> float | None:
                              "remove it or use another --out")
     done = [step for step, _ in list_checkpoints(run_dir)]
     if not (done and done[-1] >= config.steps):
-        seconds = train_run(config, run_dir, resume=saved.is_file())["seconds"]
+        seconds = train_run(config, run_dir, resume=saved.is_file())["train_seconds"]
         atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
     return json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None
 

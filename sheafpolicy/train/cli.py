@@ -70,7 +70,9 @@ def prepare_run(args: argparse.Namespace) -> TrainConfig:
 
 def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
               on_evaluate: Callable[[int, Any], dict[str, float]] | None = None) -> dict[str, Any]:
-    """Load the dataset, build and fit the policy, train; returns a small summary.
+    """Load the dataset, build and fit the policy, train; returns a small summary: ``steps_run``,
+    ``final_loss``, ``seconds`` (this call, setup included) and ``train_seconds`` (the run's training
+    steps over all its fits, resumed ones included; None where a resumed checkpoint does not record it).
 
     The run's ``config.json`` gets the resolved policy (every ``PolicyConfig`` field in
     ``policy``), and every checkpoint the dataset's fingerprint, which ``resume`` must match.
@@ -98,8 +100,10 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
     extra = {"policy_config": policy.cfg.to_dict(), "dataset_meta": _jsonable(meta),
              "dataset_fingerprint": dataset.buffer.fingerprint()}
     started = time.perf_counter()
-    losses = Trainer(config, policy, dataset, out, extra_state=extra, on_evaluate=on_evaluate).fit(resume=resume)
-    return {"steps_run": len(losses), "final_loss": losses[-1] if losses else None, "seconds": time.perf_counter() - started}
+    trainer = Trainer(config, policy, dataset, out, extra_state=extra, on_evaluate=on_evaluate)
+    losses = trainer.fit(resume=resume)
+    return {"steps_run": len(losses), "final_loss": losses[-1] if losses else None, "seconds": time.perf_counter() - started,
+            "train_seconds": trainer.train_seconds}
 
 
 def _warn_about_windows(config: TrainConfig, dataset: Any) -> None:

@@ -228,6 +228,9 @@ class Trainer:
             compile_stacks(self.policy)  # after the EMA's copy: evaluation runs the plain modules
         self.model: nn.Module | None = None  # the DistributedDataParallel wrapper while a distributed fit runs
         self.step = 0
+        #: wall seconds spent in training steps (and their logging) over every fit of the run, resumed ones
+        #: included; None after resuming a checkpoint that does not record it
+        self.train_seconds: float | None = 0.0
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -244,6 +247,7 @@ class Trainer:
             tensors = {"model": self.policy.state_dict(), "optimizer": opt_tensors}
             state: dict[str, Any] = {
                 "step": self.step,
+                "train_seconds": self.train_seconds,
                 "config": self.config.to_dict(),
                 "optimizer": opt_json,
                 "lr_scheduler": self.lr_scheduler.state_dict(),
@@ -302,6 +306,7 @@ class Trainer:
             self.scaler.load_state_dict(state["grad_scaler"])
         self._restore_rng(path, state)
         self.step = int(state["step"])
+        self.train_seconds = state.get("train_seconds")
         return path
 
     def _restore_rng(self, path: Path, state: dict[str, Any]) -> None:
@@ -430,6 +435,8 @@ class Trainer:
                     losses.append(values["loss"])
                     if logger is not None and (self.step % config.log_every == 0 or self.step == end):
                         logger.log(self.step, {**values, "samples_per_s": rate})
+                    if self.train_seconds is not None:
+                        self.train_seconds += time.perf_counter() - started
                     bar.update(1)
                     bar.set_postfix(loss=f"{values['loss']:.4f}", lr=f"{values['lr']:.2e}", samples_s=f"{rate:.0f}")
                     signum = self.dist.max_int(stop.received or 0)  # a signal to any rank stops every rank
