@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from sheafpolicy.train.checkpoint import latest_checkpoint, list_checkpoints
 from sheafpolicy.train.metrics import read_metrics
 from sheafpolicy.train.sampler import StepBatchSampler
 from sheafpolicy.train.state import capture_rng_state, optimizer_from_payload, optimizer_to_payload, restore_rng_state
+from sheafpolicy.train.trainer import TRAIN_TIME
 
 from sheafpolicy.envs import make
 
@@ -100,15 +102,13 @@ def test_resume_from_a_mid_interval_stop_replays_from_the_last_checkpoint(tmp_pa
     full = train(tmp_path / "full", config)
     train(tmp_path / "split", config, stop_at=6)  # checkpoints at 4 and 6 (the stop)
     # simulate a crash after step 4: remove the checkpoint written at the stop
-    import shutil
-
     shutil.rmtree(tmp_path / "split" / "checkpoints" / "step_00000006")
     resumed = train(tmp_path / "split", config, resume=True)
     assert resumed == full[4:]
     assert [r["step"] for r in read_metrics(tmp_path / "split" / "metrics.csv")] == list(range(1, 9))
 
 
-def test_training_seconds_add_up_over_a_resume_and_are_unknown_after_a_checkpoint_without_them(tmp_path):
+def test_training_seconds_add_up_over_a_resume_and_are_unknown_where_the_run_did_not_record_them(tmp_path):
     def fit(run_dir, resume=False, stop_at=None):
         torch.manual_seed(123)
         trainer = Trainer(tiny_config(), tiny_policy(), SyntheticSequences(), run_dir)
@@ -116,18 +116,19 @@ def test_training_seconds_add_up_over_a_resume_and_are_unknown_after_a_checkpoin
         return trainer.train_seconds
 
     def recorded(run_dir):
-        return load_checkpoint(latest_checkpoint(run_dir))[1]["train_seconds"]
+        return json.loads((run_dir / TRAIN_TIME).read_text())
 
     first = fit(tmp_path / "split", stop_at=5)
-    assert first > 0 and recorded(tmp_path / "split") == first
+    assert first > 0 and recorded(tmp_path / "split") == {"step": 5, "seconds": first}
     total = fit(tmp_path / "split", resume=True)
-    assert total > first and recorded(tmp_path / "split") == total  # the resumed part adds to the first
+    assert total > first and recorded(tmp_path / "split") == {"step": 8, "seconds": total}  # the resumed part adds
 
     fit(tmp_path / "old", stop_at=5)
-    tensors, state = load_checkpoint(latest_checkpoint(tmp_path / "old"))
-    del state["train_seconds"]  # a checkpoint written before the trainer kept its seconds
-    save_checkpoint(latest_checkpoint(tmp_path / "old"), tensors, state)
+    (tmp_path / "old" / TRAIN_TIME).unlink()  # a run trained before the trainer kept its seconds
     assert fit(tmp_path / "old", resume=True) is None
+    fit(tmp_path / "lost", stop_at=6)  # checkpoints at 3 and 6; the time recorded at 6
+    shutil.rmtree(tmp_path / "lost" / "checkpoints" / "step_00000006")  # lost: the run resumes from 3
+    assert fit(tmp_path / "lost", resume=True) is None
 
 
 def test_keep_every_keeps_the_multiples_beside_the_newest_and_may_change_on_resume(tmp_path):
@@ -404,8 +405,6 @@ def test_a_second_training_into_a_locked_run_directory_is_refused_at_once(tmp_pa
 
 
 def test_a_fresh_run_refuses_a_directory_holding_a_run_without_checkpoints(tmp_path):
-    import shutil
-
     first = train(tmp_path, tiny_config(steps=3, checkpoint_every=10))
     shutil.rmtree(tmp_path / "checkpoints")  # as if killed before its first checkpoint
     metrics = (tmp_path / "metrics.csv").read_text()

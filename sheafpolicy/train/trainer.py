@@ -8,7 +8,8 @@ One optimizer step ``s`` (0-based) does::
 
 Checkpoints (every ``checkpoint_every`` steps and at the end) hold the model, EMA and
 optimizer tensors (safetensors) and the step, config, scheduler state and RNG states (JSON),
-so ``fit(resume=True)`` continues with bit-identical losses on CPU.
+so ``fit(resume=True)`` continues with bit-identical losses on CPU. Beside them, ``train_time.json``
+holds the training steps' seconds up to the newest checkpoint, which a resumed fit adds to.
 
 Nothing is lost: ``fit`` holds an exclusive lock on ``run_dir`` (a second writer gets
 ``LockedError`` at once), a fresh run refuses a directory that holds any run, a resumed run
@@ -68,6 +69,7 @@ from sheafpolicy.data.lock import RUN_LOCK, exclusive_lock
 from sheafpolicy.nn.ema import EMA
 from sheafpolicy.train.checkpoint import (
     CheckpointError,
+    atomic_write_text,
     checkpoint_dir,
     latest_checkpoint,
     list_checkpoints,
@@ -99,6 +101,9 @@ RESUMABLE_CHANGES = frozenset(
 RUN_FILES = ("config.json", "metrics.csv", "eval_metrics.csv", "checkpoints")
 #: ``extra_state`` entries a resumed run must share with its checkpoint.
 MATCH_ON_RESUME = ("dataset_fingerprint",)
+#: ``{"step": s, "seconds": t}``: the training steps' wall seconds up to the newest checkpoint ``s``, over every
+#: fit of the run. Beside the checkpoints, not in them: a checkpoint's bytes do not depend on the machine's speed.
+TRAIN_TIME = "train_time.json"
 
 #: ``on_evaluate(step, policy) -> {metric: value}``: the periodic evaluation callback.
 EvaluateFn = Callable[[int, nn.Module], dict[str, float]]
@@ -229,7 +234,7 @@ class Trainer:
         self.model: nn.Module | None = None  # the DistributedDataParallel wrapper while a distributed fit runs
         self.step = 0
         #: wall seconds spent in training steps (and their logging) over every fit of the run, resumed ones
-        #: included; None after resuming a checkpoint that does not record it
+        #: included; None after resuming a checkpoint whose time ``TRAIN_TIME`` does not hold
         self.train_seconds: float | None = 0.0
 
     # ------------------------------------------------------------------ checkpoints
@@ -247,7 +252,6 @@ class Trainer:
             tensors = {"model": self.policy.state_dict(), "optimizer": opt_tensors}
             state: dict[str, Any] = {
                 "step": self.step,
-                "train_seconds": self.train_seconds,
                 "config": self.config.to_dict(),
                 "optimizer": opt_json,
                 "lr_scheduler": self.lr_scheduler.state_dict(),
@@ -262,6 +266,7 @@ class Trainer:
             if self.ema is not None:
                 tensors["ema"] = self.ema.state_dict()
             save_checkpoint(path, tensors, state)
+            atomic_write_text(self.run_dir / TRAIN_TIME, json.dumps({"step": self.step, "seconds": self.train_seconds}) + "\n")
             every = self.config.keep_every
             for step, old in list_checkpoints(self.run_dir)[: -self.config.keep_checkpoints]:
                 if not (every and step % every == 0):
@@ -306,8 +311,19 @@ class Trainer:
             self.scaler.load_state_dict(state["grad_scaler"])
         self._restore_rng(path, state)
         self.step = int(state["step"])
-        self.train_seconds = state.get("train_seconds")
+        self.train_seconds = self._recorded_seconds()
         return path
+
+    def _recorded_seconds(self) -> float | None:
+        """The training seconds ``TRAIN_TIME`` holds for the step just loaded; None if it holds another step
+        (the newest checkpoint was lost) or none (a run trained before the trainer kept its time)."""
+        try:
+            recorded = json.loads((self.run_dir / TRAIN_TIME).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(recorded, dict) or recorded.get("step") != self.step:
+            return None
+        return recorded.get("seconds")
 
     def _restore_rng(self, path: Path, state: dict[str, Any]) -> None:
         """This rank's RNG states from the checkpoint; on another number of ranks, rank 0 takes the
