@@ -72,7 +72,8 @@ def train_run(config: TrainConfig, out: str | Path, resume: bool = False,
               on_evaluate: Callable[[int, Any], dict[str, float]] | None = None) -> dict[str, Any]:
     """Load the dataset, build and fit the policy, train; returns a small summary: ``steps_run``,
     ``final_loss``, ``seconds`` (this call, setup included) and ``train_seconds`` (the run's training
-    steps over all its fits, resumed ones included; None where a resumed checkpoint does not record it).
+    steps over all its fits, resumed ones included; None where the run's ``train_time.json`` does not
+    hold the step it resumed from).
 
     The run's ``config.json`` gets the resolved policy (every ``PolicyConfig`` field in
     ``policy``), and every checkpoint the dataset's fingerprint, which ``resume`` must match.
