@@ -8,7 +8,7 @@
 A backend runs these two functions on every job and returns ``done``: :func:`run_locally` one
 job after the other in this process, :func:`sheafpolicy.evaluate.cluster.run_on_ray` as Ray
 tasks. Everything a job makes lives in its run directory (the train CLI's layout, plus
-``eval/<name>/episodes.csv`` and ``summary.json`` per evaluation, and ``train_seconds.json``),
+``eval/<name>/episodes.csv`` and ``summary.json`` per evaluation),
 so whichever backend wrote a directory, either resumes it. Two jobs may share a run directory
 (``latenttom_sl`` evaluates the ``latenttom`` run of its seed with ``consensus_at_inference``):
 each keeps its evaluations in its own ``eval_dir``, and a backend trains the run once. Each result is keyed by what made
@@ -84,18 +84,19 @@ class RunJob:
 
 
 def run_training(job: RunJob) -> float | None:
-    """Train (or resume, or skip) the job's run; the seconds its training took (None if unknown).
+    """Train (or resume, or skip) the job's run; the seconds its training steps took over all its fits
+    (an interrupted and resumed run counts every part), as the trainer records them beside the newest
+    checkpoint (``TRAIN_TIME``); None where that record is missing.
 
     A run directory holding a run with another config (anything but the resumable keys) is
-    refused. The seconds its training steps took over all its fits (an interrupted and resumed run
-    counts every part) are saved in ``RUN_DIR/train_seconds.json``.
+    refused.
     """
     from sheafpolicy.data import ReplayBuffer
     from sheafpolicy.train.build import resolve_config
     from sheafpolicy.train.cli import train_run
-    from sheafpolicy.train.trainer import config_changes
+    from sheafpolicy.train.trainer import config_changes, recorded_train_seconds
 
-    run_dir, timing_file = Path(job.run_dir), Path(job.run_dir) / "train_seconds.json"
+    run_dir = Path(job.run_dir)
     meta = ReplayBuffer.open(job.config["data"]).attrs
     config = resolve_config(TrainConfig.from_dict(job.config), meta)
     saved = run_dir / "config.json"
@@ -108,9 +109,8 @@ def run_training(job: RunJob) -> float | None:
                              "remove it or use another --out")
     done = [step for step, _ in list_checkpoints(run_dir)]
     if not (done and done[-1] >= config.steps):
-        seconds = train_run(config, run_dir, resume=saved.is_file())["train_seconds"]
-        atomic_write_text(timing_file, json.dumps({"seconds": seconds}) + "\n")
-    return json.loads(timing_file.read_text())["seconds"] if timing_file.is_file() else None
+        return train_run(config, run_dir, resume=saved.is_file())["train_seconds"]
+    return recorded_train_seconds(run_dir, done[-1])
 
 
 def run_evaluation(job: RunJob, evaluation: Evaluation) -> dict[str, Any]:

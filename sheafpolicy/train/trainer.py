@@ -105,6 +105,18 @@ MATCH_ON_RESUME = ("dataset_fingerprint",)
 #: fit of the run. Beside the checkpoints, not in them: a checkpoint's bytes do not depend on the machine's speed.
 TRAIN_TIME = "train_time.json"
 
+def recorded_train_seconds(run_dir: str | Path, step: int) -> float | None:
+    """The training seconds ``run_dir``'s ``TRAIN_TIME`` holds up to checkpoint ``step``; None if it holds
+    another step (that checkpoint was lost) or none (a run trained before the trainer kept its time)."""
+    try:
+        recorded = json.loads((Path(run_dir) / TRAIN_TIME).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(recorded, dict) or recorded.get("step") != step:
+        return None
+    return recorded.get("seconds")
+
+
 #: ``on_evaluate(step, policy) -> {metric: value}``: the periodic evaluation callback.
 EvaluateFn = Callable[[int, nn.Module], dict[str, float]]
 
@@ -311,19 +323,8 @@ class Trainer:
             self.scaler.load_state_dict(state["grad_scaler"])
         self._restore_rng(path, state)
         self.step = int(state["step"])
-        self.train_seconds = self._recorded_seconds()
+        self.train_seconds = recorded_train_seconds(self.run_dir, self.step)
         return path
-
-    def _recorded_seconds(self) -> float | None:
-        """The training seconds ``TRAIN_TIME`` holds for the step just loaded; None if it holds another step
-        (the newest checkpoint was lost) or none (a run trained before the trainer kept its time)."""
-        try:
-            recorded = json.loads((self.run_dir / TRAIN_TIME).read_text())
-        except (OSError, ValueError):
-            return None
-        if not isinstance(recorded, dict) or recorded.get("step") != self.step:
-            return None
-        return recorded.get("seconds")
 
     def _restore_rng(self, path: Path, state: dict[str, Any]) -> None:
         """This rank's RNG states from the checkpoint; on another number of ranks, rank 0 takes the
