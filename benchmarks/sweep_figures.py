@@ -4,7 +4,9 @@
 (one N, one graph or one ``--first-seed`` at a time, as a shared machine allows) each write a
 ``results.json``; this joins their rows (:func:`sheafpolicy.evaluate.sweep.join_results`: a cell's
 rows over disjoint seeds pooled, of overlapping ones the one with the most seeds) and draws the
-figures of :func:`sheafpolicy.evaluate.sweep.write_figures`.
+figures of :func:`sheafpolicy.evaluate.sweep.write_figures`. A cell whose rows were run
+differently (:func:`sheafpolicy.evaluate.sweep.run_setup`: another budget, or an ablation's
+override) is refused: leave such sweeps out, or draw them apart.
 
     .venv/bin/python benchmarks/sweep_figures.py benchmarks/results/sweep_relay_n_12k*.json \
         --out docs/images --prefix sweep_relay_n_12k_all_

@@ -169,8 +169,9 @@ def test_the_example_sweep_uses_the_public_api_only():
     assert not [x for x in names + modules if any(part.startswith("_") and not part.startswith("__") for part in x.split("."))]
 
 
-def _payload(task, rows, seeds=None):
-    return {"task": task, "rows": rows, **({"seeds": seeds} if seeds is not None else {})}
+def _payload(task, rows, seeds=None, options="progress=false", budget="recipe r at its own budget"):
+    return {"command": f"sheafpolicy sweep --task {task} {options}", "budget": budget, "task": task, "rows": rows,
+            **({"seeds": seeds} if seeds is not None else {})}
 
 
 def _row(seeds, successes, episodes, latency):
@@ -207,6 +208,30 @@ def test_join_results_pools_hand_offs_over_episodes_where_every_seed_has_them():
     assert pooled["handoffs_mean"] == (50 * 1.0 + 150 * 3.0) / 200 and pooled["latency_p50_ms"] == 70.0
     _, (partial,) = join_results([_payload("relay_n", [first], seeds=[0]), _payload("relay_n", [_row(1, 9, 150, 60.0)], seeds=[1])])
     assert "handoffs_mean" not in partial
+
+
+def test_join_results_refuses_a_cell_whose_rows_were_run_differently():
+    """An ablation (an override that changes what is learned) or another budget is not the same
+    experiment; overrides that change only the record keeping, or their spacing, are."""
+    first = _payload("transport_n", [_row(1, 7, 50, 80.0)], seeds=[0], options="progress=false keep_every=6000")
+    ablation = _payload("transport_n", [_row(1, 9, 50, 60.0)], seeds=[1], options="progress=false policy.conf_weight=0")
+    with pytest.raises(ValueError, match=r"N=6 latenttom complete identity holds rows run differently "
+                                         r"\(overrides: \[\] against \['policy.conf_weight=0'\]\)"):
+        join_results([first, ablation])
+    with pytest.raises(ValueError, match="budget: 'a' against 'b'"):
+        join_results([_payload("transport_n", [_row(1, 7, 50, 80.0)], seeds=[0], budget="a"),
+                      _payload("transport_n", [_row(1, 9, 50, 60.0)], seeds=[1], budget="b")])
+    with pytest.raises(ValueError, match="task options"):
+        join_results([first, _payload("transport_n", [_row(1, 9, 50, 60.0)], seeds=[1],
+                                      options="--task-option con_view=partial")])
+    same = _payload("transport_n", [_row(1, 9, 50, 60.0)], seeds=[1], options="log_every=50 'torch_threads = 2'")
+    _, (row,) = join_results([first, same])
+    assert (row["seeds"], row["successes"]) == (2, 16)
+    other_cell = _payload("transport_n", [{**_row(1, 9, 50, 60.0), "method": "nddp", "graph": "-"}], seeds=[0],
+                          options="policy.conf_weight=0")
+    assert len(join_results([first, other_cell])[1]) == 2  # setups are compared within a cell only
+    with pytest.raises(ValueError, match="without its command"):
+        join_results([{"task": "transport_n", "rows": [_row(1, 7, 50, 80.0)]}])
 
 
 def test_join_results_refuses_two_tasks():

@@ -46,6 +46,7 @@ import argparse
 import csv
 import json
 import multiprocessing
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -64,10 +65,11 @@ from sheafpolicy.evaluate.reproduce import prepare_dataset
 from sheafpolicy.graph import GRAPH_NAMES
 from sheafpolicy.policy.config import MAP_KINDS, METHODS
 from sheafpolicy.train.checkpoint import atomic_write_text, checkpoint_identity, latest_checkpoint
-from sheafpolicy.train.config import load_config
+from sheafpolicy.train.config import RECORD_KEEPING_KEYS, load_config
 from sheafpolicy.train.recipes import RECIPES, fill_budget, get_recipe, protocol_recipe
 
-__all__ = ["SHEAFLESS_METHODS", "cells", "main", "maps_overrides", "measure_inference", "peak_rss_mb", "sweep", "write_figures"]
+__all__ = ["SHEAFLESS_METHODS", "cells", "join_results", "main", "maps_overrides", "measure_inference", "peak_rss_mb",
+           "run_setup", "sweep", "write_figures"]
 
 #: methods with no sheaf: the graph and the maps do not change them, so they get one cell per N
 SHEAFLESS_METHODS = ("cdp", "nddp")
@@ -230,23 +232,49 @@ def _cell_row(cell: tuple, seeds: list[dict]) -> dict[str, Any]:
                       for s in seeds])
 
 
+def run_setup(payload: dict) -> dict[str, Any]:
+    """How a sweep's runs were made beyond their cell and seed, from its ``results.json`` payload: the
+    budget, and from its command the overrides that change the experiment (not the
+    :data:`~sheafpolicy.train.config.RECORD_KEEPING_KEYS`), the scenes' task options, the observation
+    mode and SL's step. Rows of one cell may be pooled only where these agree."""
+    if "command" not in payload or "budget" not in payload:
+        raise ValueError("a results.json without its command or budget: not one that sheafpolicy sweep wrote")
+    try:
+        args = _parser().parse_args(shlex.split(payload["command"])[2:])
+    except SystemExit:  # argparse has said why on stderr
+        raise ValueError(f"a results.json whose command does not parse: {payload['command']}") from None
+    overrides = [f"{key.strip()}={value.strip()}" for key, _, value in (o.partition("=") for o in args.overrides)]
+    return {"budget": payload["budget"],
+            "overrides": sorted(o for o in overrides if o.partition("=")[0] not in RECORD_KEEPING_KEYS),
+            "task options": sorted(args.task_option), "obs mode": args.obs_mode, "sl eta": args.sl_eta}
+
+
 def join_results(payloads: list[dict]) -> tuple[str, list[dict]]:
     """The task and one row per cell of several sweeps' ``results.json`` payloads (sweeps run in pieces:
     one N, one graph or one seed at a time). A cell's rows over disjoint seeds are pooled
     (:func:`pool_rows`); of rows that share a seed, the one with more seeds is kept. A payload
-    without ``seeds`` is from before ``--first-seed``, so its seeds are ``0 .. seeds - 1``."""
+    without ``seeds`` is from before ``--first-seed``, so its seeds are ``0 .. seeds - 1``. A cell
+    whose rows were run differently (:func:`run_setup`: an ablation's override, another budget) is
+    refused: its rows are not one experiment."""
     tasks, found = set(), {}
     for payload in payloads:
         tasks.add(payload["task"])
+        setup = run_setup(payload)
         for row in payload["rows"]:
             held = frozenset(payload.get("seeds", range(row["seeds"])))
-            found.setdefault((row["n_arms"], row["method"], row["graph"], row["maps"]), []).append((held, row))
+            found.setdefault((row["n_arms"], row["method"], row["graph"], row["maps"]), []).append((held, setup, row))
     if len(tasks) != 1:
         raise ValueError(f"the results hold sweeps of {len(tasks)} tasks ({', '.join(sorted(tasks))}); give one task's")
     rows = []
     for cell in sorted(found):
+        setups = [setup for _, setup, _ in found[cell]]
+        differing = [key for key in setups[0] if any(s[key] != setups[0][key] for s in setups)]
+        if differing:
+            seen = "; ".join(f"{key}: " + " against ".join(dict.fromkeys(repr(s[key]) for s in setups)) for key in differing)
+            raise ValueError(f"N={cell[0]} {' '.join(map(str, cell[1:]))} holds rows run differently ({seen}); "
+                             "join the results of one setup")
         taken, kept = set(), []
-        for held, row in sorted(found[cell], key=lambda pair: -len(pair[0])):
+        for held, _, row in sorted(found[cell], key=lambda entry: -len(entry[0])):
             if not taken & held:
                 taken |= held
                 kept.append(row)
@@ -395,8 +423,7 @@ def line_styles(rows: list[dict]) -> dict[str, dict]:
             for i, (label, r) in enumerate(lines.items())}
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sheafpolicy sweep", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", required=True, help="transport_n or relay_n (any task with an n_arms option)")
@@ -427,7 +454,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default=None, help="output directory (default runs/sweep_<task>)")
     parser.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for every run")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(argv)
     args.argv = argv
     args.out = args.out or f"runs/sweep_{args.task}"
     fill_budget(args)

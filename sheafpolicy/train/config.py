@@ -30,6 +30,7 @@ from sheafpolicy.policy.config import METHODS, PolicyConfig
 from sheafpolicy.train.device import check_device_name
 
 __all__ = [
+    "RECORD_KEEPING_KEYS",
     "TrainConfig",
     "check_mapping",
     "load_config",
@@ -38,6 +39,12 @@ __all__ = [
     "read_config_file",
     "save_config",
 ]
+
+
+#: config keys that change how a run is logged, saved, shown or where it computes, not the experiment:
+#: runs that differ only in these are the same experiment (their results may be pooled)
+RECORD_KEEPING_KEYS = frozenset({"log_every", "checkpoint_every", "keep_checkpoints", "keep_every", "progress",
+                                 "torch_threads", "device"})
 
 
 class _StrictLoader(yaml.SafeLoader):
