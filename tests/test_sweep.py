@@ -7,7 +7,8 @@ import json
 import pytest
 
 from sheafpolicy.envs.properties import wilson_interval
-from sheafpolicy.evaluate.sweep import cells, join_results, line_styles, main as sweep_main, maps_overrides, write_figures
+from sheafpolicy.evaluate.sweep import (cells, join_results, line_styles, main as sweep_main, maps_overrides, run_setup,
+                                        write_figures)
 from sheafpolicy.train.config import load_config
 
 
@@ -74,6 +75,9 @@ def test_sweep_measures_every_cell_and_resumes(tmp_path, capsys):
     assert json.loads((run / "config.json").read_text())["policy"]["restriction_maps"] == "identity"
     assert "cut to 2 steps and 1 demonstrations per N" in (out / "results.md").read_text()
     assert "hand-offs" in (out / "results.md").read_text()
+    setup = run_setup(results)  # what the rows were run with, read back from the recorded command
+    assert setup["overrides"] == sorted(o for o in argv if "=" in o and o != "progress=false")
+    assert setup["budget"] == results["budget"] and setup["task options"] == [] and setup["sl eta"] is None
     for figure in ("success.png", "latency.png", "training.png", "messages.png", "handoffs.png"):
         assert (out / figure).stat().st_size > 0
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.name in ("manifest.json", "inference.json", "summary.json")}

@@ -335,7 +335,7 @@ def _budget(args: argparse.Namespace) -> str:
 
 
 def _write_results(out: Path, args: argparse.Namespace, rows: list[dict]) -> None:
-    command = "sheafpolicy sweep " + " ".join(args.argv)
+    command = "sheafpolicy sweep " + shlex.join(args.argv)  # quoted: run_setup parses it back
     budget = _budget(args)
     header = ["N", "method", "graph", "maps", "success [95% CI]", "train samples/s", "train s", "latency p50/p99 ms",
               "peak MB", "msgs/step", "bytes/step"]
